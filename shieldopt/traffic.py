@@ -1,0 +1,92 @@
+"""Human-driven vehicles (IDM/MOBIL) and the spawning of every vehicle.
+
+HDVs use highway-env's `IDMVehicle` parameters unchanged (see `HDV_PARAMETERS`).
+One faithful change: a ramp vehicle that has come to a stop at the end of the
+merge lane keeps evaluating MOBIL. Stock highway-env never lets a vehicle below
+1 m/s change lanes, so such a vehicle waited forever and the queue behind it
+piled up (SPEC §1, known HDV artefacts).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+
+from shieldopt import scenario
+
+
+class MergeHDV(IDMVehicle):
+    """highway-env's IDM/MOBIL vehicle that retries the merge when stopped on the merge lane."""
+
+    retry_stopped_merge: bool = True
+
+    def change_lane_policy(self) -> None:
+        super().change_lane_policy()
+        evaluated_now = self.timer == 0  # the parent resets its timer when it evaluates MOBIL
+        stopped_on_merge_lane = (self.lane_index == scenario.MERGE_LANE
+                                 and self.target_lane_index == self.lane_index
+                                 and abs(self.speed) < 1)
+        if self.retry_stopped_merge and evaluated_now and stopped_on_merge_lane:
+            left = (*scenario.MERGE_LANE[:2], scenario.MERGE_LANE[2] - 1)
+            if self.mobil(left):
+                self.target_lane_index = left
+
+
+HDV_PARAMETERS = {
+    name: getattr(IDMVehicle, name)
+    for name in ("ACC_MAX", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED",
+                 "TIME_WANTED", "DELTA", "POLITENESS", "LANE_CHANGE_MIN_ACC_GAIN",
+                 "LANE_CHANGE_MAX_BRAKING_IMPOSED", "LANE_CHANGE_DELAY")
+}
+"""The installed highway-env's IDM/MOBIL parameters, which the HDVs use as they are."""
+
+
+def spawn_slots(network, spacing: float, first: float = 5.0) -> dict[int, list[tuple[tuple, float]]]:
+    """Candidate starting points per lane number, `spacing` apart: (lane index, longitudinal).
+
+    Through lanes get slots on their first segment; the ramp gets slots on its
+    straight part and its converging part, so that every mode's vehicles fit.
+    """
+    slots: dict[int, list[tuple[tuple, float]]] = {}
+    for lane_no in (scenario.UPPER_LANE, scenario.LOWER_LANE):
+        lane = network.get_lane(("a", "b", lane_no))
+        slots[lane_no] = [(("a", "b", lane_no), s) for s in np.arange(first, lane.length - spacing / 2, spacing)]
+    ramp = network.get_lane(scenario.RAMP_STRAIGHT)
+    converge = network.get_lane(scenario.RAMP_CONVERGING)
+    ramp_slots = []
+    for x in np.arange(first, ramp.length + converge.length - spacing / 2, spacing):
+        if x < ramp.length:
+            ramp_slots.append((scenario.RAMP_STRAIGHT, float(x)))
+        else:
+            ramp_slots.append((scenario.RAMP_CONVERGING, float(x - ramp.length)))
+    slots[scenario.RAMP_LANE] = ramp_slots
+    return slots
+
+
+def spawn_vehicles(road, ego_class, n_hdv: int, rng: np.random.Generator, *, spacing: float,
+                   noise: float, speed_range: tuple[float, float]):
+    """Place the ego on a uniformly random lane and `n_hdv` HDVs on distinct free slots.
+
+    Returns the ego vehicle. Raises ValueError if there are fewer slots than vehicles.
+    """
+    slots = spawn_slots(road.network, spacing)
+    n_slots = sum(len(v) for v in slots.values())
+    if n_hdv + 1 > n_slots:
+        raise ValueError(f"{n_hdv} HDVs and the ego do not fit in the {n_slots} spawn slots")
+    ego_lane = int(rng.integers(3))
+    ego_slot = slots[ego_lane].pop(int(rng.integers(len(slots[ego_lane]))))
+    free = [slot for lane_no in sorted(slots) for slot in slots[lane_no]]
+    chosen = [free[i] for i in rng.choice(len(free), size=n_hdv, replace=False)]
+
+    def make(cls, slot):
+        lane_index, s = slot
+        lane = road.network.get_lane(lane_index)
+        s = s + rng.uniform(-noise, noise)
+        speed = rng.uniform(*speed_range)
+        return cls(road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=speed)
+
+    ego = make(ego_class, ego_slot)
+    road.vehicles.append(ego)
+    for slot in chosen:
+        road.vehicles.append(make(MergeHDV, slot))
+    return ego
