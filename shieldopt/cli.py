@@ -50,7 +50,18 @@ def build_parser() -> argparse.ArgumentParser:
                       help="output GIF (default: results/demo.gif)")
     demo.add_argument("--max-steps", type=_positive_int, default=300,
                       help="policy steps before the episode is cut (default: 300)")
+    sub.add_parser("settings", help="list the environment's config keys with defaults and units",
+                   description="List every config key of the merging environment, its default and meaning.")
     return parser
+
+
+def _settings(args) -> int:
+    from shieldopt.config import SETTINGS
+
+    width = max(len(k) for k in SETTINGS)
+    for key, setting in SETTINGS.items():
+        print(f"{key:<{width}}  {setting.default!r}\n{'':<{width}}  {setting.help}")
+    return 0
 
 
 def _demo(args) -> int:
@@ -69,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"demo": _demo}[args.command](args)
+        return {"demo": _demo, "settings": _settings}[args.command](args)
     except (ValueError, OSError) as exc:
         print(f"shieldopt {args.command}: error: {exc}", file=sys.stderr)
         return 2
