@@ -1,0 +1,403 @@
+"""The motion model (SPEC §2): a CasADi roll-out of the ego and its neighbours.
+
+One symbolic roll-out covers the ego and its N nearest neighbours over T_n
+policy steps, stepped at the simulation rate. It mirrors highway-env's own
+models term by term:
+
+* every vehicle: the kinematic bicycle model of `Vehicle.step`, steered by the
+  lateral/heading controllers of `ControlledVehicle.steering_control` towards
+  its target lane, with `follow_road`'s switch to the next lane segment;
+* the ego: `ControlledVehicle.speed_control` towards its target speed, plus a
+  correction u_k per policy step (the shield's decision variable);
+* the neighbours: IDM (`IDMVehicle.acceleration`) with respect to their
+  nearest leader on their lane among the ego, the other neighbours and the
+  obstacle, searched on the lane segments that `MergeRoad.neighbour_vehicles`
+  searches; while changing lanes, the minimum over both lanes. Their MOBIL
+  decision is evaluated once, at the start of the horizon, and held.
+
+The roll-out is built once per (geometry, horizon, N) as a `casadi.Function`,
+mapped over the candidate actions, and differentiated with respect to u.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
+
+from shieldopt import scenario
+
+# highway-env's controller and IDM constants, read from the installed classes.
+KP_A = ControlledVehicle.KP_A
+KP_HEADING = ControlledVehicle.KP_HEADING
+KP_LATERAL = ControlledVehicle.KP_LATERAL
+TAU_PURSUIT = ControlledVehicle.TAU_PURSUIT
+MAX_STEERING = ControlledVehicle.MAX_STEERING_ANGLE
+IDM_ACC_MAX = IDMVehicle.ACC_MAX
+IDM_COMFORT_ACC_MAX = IDMVehicle.COMFORT_ACC_MAX
+IDM_COMFORT_ACC_MIN = IDMVehicle.COMFORT_ACC_MIN
+IDM_DISTANCE_WANTED = IDMVehicle.DISTANCE_WANTED
+IDM_TIME_WANTED = IDMVehicle.TIME_WANTED
+IDM_DELTA = IDMVehicle.DELTA
+VEHICLE_LENGTH = Vehicle.LENGTH
+VEHICLE_WIDTH = Vehicle.WIDTH
+LANE_MARGIN = 1.0  # [m] `on_lane(margin=1)` in neighbour searches
+NOT_ZERO = 1e-2  # highway_env.utils.not_zero's epsilon
+
+# Route ids: the upper through lane, the lower through lane, the ramp (straight, sine, merge lane).
+UPPER, LOWER, RAMP = 0, 1, 2
+
+# Parameters of each neighbour, in this order.
+NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
+                    "present", "crashed")
+EGO_PARAMS = ("target_speed", "target_route")
+# Each neighbour's leader on its origin and on its target lane at the start of the horizon
+# (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
+# obstacle, or an unmodelled vehicle driving at constant speed.
+SLOT_PARAMS = ("external", "external_x", "external_speed")
+
+
+def slot_size(n: int) -> int:
+    return n + 1 + len(SLOT_PARAMS)
+
+
+def param_size(n: int) -> int:
+    return len(EGO_PARAMS) + n * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n)) + 3
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """The lanes of the merging road, as the predictor needs them [m, rad/m, rad]."""
+
+    upper_y: float
+    lower_y: float
+    ramp_y: float
+    sine_x0: float
+    sine_x1: float
+    sine_mid_y: float
+    amplitude: float
+    pulsation: float
+    phase: float
+    merge_y: float
+    merge_x0: float
+    merge_x1: float
+    road_end: float
+    lane_width: float
+    speed_limit: float
+    obstacle_length: float
+
+    @classmethod
+    def from_network(cls, network) -> "Geometry":
+        ramp = network.get_lane(scenario.RAMP_STRAIGHT)
+        sine = network.get_lane(scenario.RAMP_CONVERGING)
+        merge = network.get_lane(scenario.MERGE_LANE)
+        last = network.get_lane(("c", "d", 1))
+        return cls(
+            upper_y=float(network.get_lane(("a", "b", 0)).start[1]),
+            lower_y=float(network.get_lane(("a", "b", 1)).start[1]),
+            ramp_y=float(ramp.start[1]),
+            sine_x0=float(sine.start[0]), sine_x1=float(sine.end[0]),
+            sine_mid_y=float(sine.start[1]), amplitude=float(sine.amplitude),
+            pulsation=float(sine.pulsation), phase=float(sine.phase),
+            merge_y=float(merge.start[1]), merge_x0=float(merge.start[0]), merge_x1=float(merge.end[0]),
+            road_end=float(last.end[0]), lane_width=float(merge.width),
+            speed_limit=float(merge.speed_limit), obstacle_length=float(Obstacle.LENGTH),
+        )
+
+    @staticmethod
+    def route_of(lane_index) -> int:
+        """Route id (UPPER, LOWER or RAMP) of a highway-env lane index."""
+        if tuple(lane_index) in scenario.RAMP_LANES:
+            return RAMP
+        return UPPER if lane_index[2] == 0 else LOWER
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    horizon: int  # T_n [policy steps]
+    n_neighbours: int  # N
+    steps_per_action: int  # simulation steps per policy step
+    dt: float  # simulation step [s]
+
+    @property
+    def n_steps(self) -> int:
+        return self.horizon * self.steps_per_action
+
+
+# ------------------------------------------------------------------ geometry
+def _pick(route, upper, lower, ramp):
+    """Select by route id; `route` is a parameter, so only one branch is ever live."""
+    return ca.if_else(route > 1.5, ramp, ca.if_else(route > 0.5, lower, upper))
+
+
+def _ramp_centre_y(g: Geometry, x):
+    sine = g.sine_mid_y + g.amplitude * ca.sin(g.pulsation * (x - g.sine_x0) + g.phase)
+    return ca.if_else(x < g.sine_x0, g.ramp_y, ca.if_else(x < g.sine_x1, sine, g.merge_y))
+
+
+def _steer_reference(g: Geometry, x, y, v, route):
+    """Lateral offset from the target lane and the lane heading ahead (steering_control).
+
+    On the ramp route the target segment switches where `follow_road` switches it,
+    half a vehicle length before each segment's end; after the merge lane it is
+    the lower through lane.
+    """
+    half = VEHICLE_LENGTH / 2
+    s = x - g.sine_x0
+    sine_lat = y - (g.sine_mid_y + g.amplitude * ca.sin(g.pulsation * s + g.phase))
+    sine_heading = ca.atan(g.amplitude * g.pulsation * ca.cos(g.pulsation * (s + v * TAU_PURSUIT) + g.phase))
+    on_straight = x <= g.sine_x0 - half
+    on_sine = x <= g.sine_x1 - half
+    on_merge = x <= g.merge_x1 - half
+    ramp_lat = ca.if_else(on_straight, y - g.ramp_y,
+                          ca.if_else(on_sine, sine_lat, ca.if_else(on_merge, y - g.merge_y, y - g.lower_y)))
+    ramp_heading = ca.if_else(on_straight, 0.0, ca.if_else(on_sine, sine_heading, 0.0))
+    return _pick(route, y - g.upper_y, y - g.lower_y, ramp_lat), _pick(route, 0.0, 0.0, ramp_heading)
+
+
+def _search_window(g: Geometry, x, route):
+    """x range of the lane segments that `MergeRoad.neighbour_vehicles` searches from x.
+
+    The segment the vehicle is on, its successor and its predecessor, each
+    extended by a vehicle length as `AbstractLane.on_lane` does.
+    """
+    ext = VEHICLE_LENGTH
+    through_lo = ca.if_else(x < g.merge_x1, -ext, g.sine_x1 - ext)
+    through_hi = ca.if_else(x < g.sine_x1, g.merge_x1 + ext, g.road_end + ext)
+    ramp_lo = ca.if_else(x < g.sine_x1, -ext, g.sine_x0 - ext)
+    ramp_hi = ca.if_else(x < g.sine_x0, g.sine_x1 + ext, g.merge_x1 + ext)
+    return _pick(route, through_lo, through_lo, ramp_lo), _pick(route, through_hi, through_hi, ramp_hi)
+
+
+# ------------------------------------------------------------------ dynamics
+def _not_zero(v):
+    return ca.if_else(ca.fabs(v) > NOT_ZERO, v, ca.if_else(v >= 0, NOT_ZERO, -NOT_ZERO))
+
+
+def _clip(v, lo, hi):
+    return ca.fmin(ca.fmax(v, lo), hi)
+
+
+def _steering(g, x, y, psi, v, route):
+    lat, lane_heading = _steer_reference(g, x, y, v, route)
+    heading_cmd = ca.asin(_clip(-KP_LATERAL * lat / _not_zero(v), -1, 1))
+    heading_ref = lane_heading + _clip(heading_cmd, -math.pi / 4, math.pi / 4)
+    err = heading_ref - psi
+    rate_cmd = KP_HEADING * ca.atan2(ca.sin(err), ca.cos(err))
+    slip = ca.asin(_clip(VEHICLE_LENGTH / 2 / _not_zero(v) * rate_cmd, -1, 1))
+    return _clip(ca.atan(2 * ca.tan(slip)), -MAX_STEERING, MAX_STEERING)
+
+
+def _bicycle(state, delta, acc, dt):
+    x, y, psi, v = state
+    beta = ca.atan(0.5 * ca.tan(delta))
+    return (x + v * ca.cos(psi + beta) * dt,
+            y + v * ca.sin(psi + beta) * dt,
+            psi + v * ca.sin(beta) / (VEHICLE_LENGTH / 2) * dt,
+            v + acc * dt)
+
+
+def _idm(me, v0, leader_d, leader_v_along, has_leader):
+    """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any."""
+    v = me[3]
+    free = IDM_COMFORT_ACC_MAX * (1 - (ca.fmax(v, 0) / ca.fabs(_not_zero(v0))) ** IDM_DELTA)
+    ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
+    d_star = IDM_DISTANCE_WANTED + v * IDM_TIME_WANTED + v * (v - leader_v_along) / (2 * math.sqrt(ab))
+    braking = IDM_COMFORT_ACC_MAX * (d_star / _not_zero(leader_d)) ** 2
+    return free - ca.if_else(has_leader, braking, 0.0)
+
+
+def _slot_candidate(slot, neighbours, nb, obstacle, me, t):
+    """The leader candidate that a slot selects, as (x, y, present, speed along my heading)."""
+    n = len(neighbours)
+    w, external, ext_x, ext_v = slot[:n + 1], slot[n + 1], slot[n + 2], slot[n + 3]
+    obs_x, obs_y, obs_present = obstacle
+    x = sum(w[j] * neighbours[j][0] for j in range(n)) + w[n] * obs_x + external * (ext_x + ext_v * t)
+    # An unmodelled leader stays where it was found: on the lane searched (y is taken from `me`).
+    y = sum(w[j] * neighbours[j][1] for j in range(n)) + w[n] * obs_y + external * me[1]
+    heading = sum(w[j] * neighbours[j][2] for j in range(n))
+    speed = sum(w[j] * neighbours[j][3] for j in range(n)) + external * ext_v
+    present = sum(w[j] * nb[j]["present"] for j in range(n)) + w[n] * obs_present + external
+    return x, y, present, speed * ca.cos(heading - me[2])
+
+
+def _leader(g, me, candidates, route):
+    """Nearest candidate ahead on `route` within the search window: (distance, speed along me, found)."""
+    x = me[0]
+    lo, hi = _search_window(g, x, route)
+    reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+    best_d, best_v, found = ca.SX(1e9), ca.SX(0.0), ca.SX(0.0)
+    for cx, cy, present, along in candidates:
+        on_route = ca.fabs(cy - _route_centre_y(g, cx, route)) <= reach
+        valid = ca.logic_and(ca.logic_and(present > 0.5, on_route),
+                             ca.logic_and(cx >= x, ca.logic_and(cx >= lo, cx < hi)))
+        d = cx - x
+        better = ca.logic_and(valid, d <= best_d)  # ties go to the later object, as in highway-env
+        best_v = ca.if_else(better, along, best_v)
+        best_d = ca.if_else(better, d, best_d)
+        found = ca.if_else(better, 1.0, found)
+    return best_d, best_v, found > 0.5
+
+
+def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
+    """rollout(z0, p, u) -> (traj, gaps, dy, a_ego, terminal, dy_target).
+
+    z0: [x, y, heading, speed] of the ego, then of each neighbour: (4·(N+1),).
+    p:  EGO_PARAMS, then NEIGHBOUR_PARAMS for each neighbour, then the
+        obstacle's x, y and presence.
+    u:  the ego's acceleration correction at each policy step: (T_n,) [m/s²].
+
+    traj: (4·(N+1), M+1) states over the M = 3·T_n simulation steps;
+    gaps: (N+1, M) bumper gaps |Δx| − (L_e + L_j)/2 to each neighbour, then to
+    the obstacle, after each simulation step; dy: the same shape, lateral
+    offsets y_j − y_e; a_ego: (M,) ego accelerations applied;
+    terminal: final ego speed and x, then each object's final speed and x_j − x_e;
+    dy_target: (N+1,) each object's final lateral offset from the ego's target route.
+    """
+    n, T, M, dt = spec.n_neighbours, spec.horizon, spec.n_steps, spec.dt
+    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    n_p = param_size(n)
+    z0 = ca.SX.sym("z0", 4 * (n + 1))
+    p_sym = ca.SX.sym("p", n_p)
+    u_sym = ca.SX.sym("u", T)
+
+    ego_vt, ego_route = p_sym[0], p_sym[1]
+    nb, slots = [], []
+    for i in range(n):
+        base = n_ego + i * (n_nb + 2 * n_slot)
+        nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
+        slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
+    obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
+    obstacle = (obs_x, obs_y, obs_present)
+
+    states = [tuple(z0[4 * i + k] for k in range(4)) for i in range(n + 1)]
+    traj = [ca.vertcat(*[s for st in states for s in st])]
+    gaps, dys, a_ego = [], [], []
+    for m in range(M):
+        ego = states[0]
+        # Ego: speed controller towards the target speed, plus the shield's correction.
+        acc_e = KP_A * (ego_vt - ego[3]) + u_sym[m // spec.steps_per_action]
+        x, y, psi, v = _bicycle(ego, _steering(g, *ego, ego_route), acc_e, dt)
+        new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
+        a_ego.append(acc_e)
+        for i in range(n):
+            me, q = states[1 + i], nb[i]
+            target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
+            ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
+            ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along)
+            slot_cands = [_slot_candidate(slot, states[1:], nb, obstacle, me, m * dt) for slot in slots[i]]
+            v0 = ca.fmin(q["target_speed"], g.speed_limit)
+            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]], target))
+            # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
+            # also brakes for the origin lane's leader.
+            own = _lane_distances(g, me)
+            nearer_target = _pick(target, *own) <= _pick(q["origin_route"], *own)
+            acc_origin = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[0]], q["origin_route"]))
+            acc = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
+            acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
+            delta = _steering(g, *me, target)
+            crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
+            new_states.append(_bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt))
+        states = new_states
+        traj.append(ca.vertcat(*[s for st in states for s in st]))
+        ego = states[0]
+        row_gap = [ca.fabs(states[1 + i][0] - ego[0]) - (VEHICLE_LENGTH + nb[i]["length"]) / 2 for i in range(n)]
+        row_gap.append(ca.fabs(obs_x - ego[0]) - (VEHICLE_LENGTH + g.obstacle_length) / 2)
+        gaps.append(ca.vertcat(*row_gap))
+        dys.append(ca.vertcat(*[states[1 + i][1] - ego[1] for i in range(n)], obs_y - ego[1]))
+
+    ego = states[0]
+    terminal = [ego[3], ego[0]]
+    dy_target = []
+    for i in range(n):
+        o = states[1 + i]
+        terminal += [o[3], o[0] - ego[0]]
+        dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
+    terminal += [ca.SX(0.0), obs_x - ego[0]]
+    dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
+    return ca.Function(
+        "rollout", [z0, p_sym, u_sym],
+        [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
+         ca.vertcat(*terminal), ca.vertcat(*dy_target)],
+        ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"])
+
+
+def _lane_distances(g: Geometry, state):
+    """|lateral offset| of a vehicle from the upper, lower and ramp centrelines [m]."""
+    x, y = state[0], state[1]
+    return ca.fabs(y - g.upper_y), ca.fabs(y - g.lower_y), ca.fabs(y - _ramp_centre_y(g, x))
+
+
+def _route_centre_y(g: Geometry, x, route):
+    return _pick(route, g.upper_y, g.lower_y, _ramp_centre_y(g, x))
+
+
+# ------------------------------------------------------------- Python side
+@dataclass(frozen=True)
+class Functions:
+    rollout: ca.Function  # (z0, p, u) -> traj, gaps, dy, a_ego, terminal, dy_target
+    linearised: ca.Function  # the same outputs, then d[vec(gaps); a_ego; terminal]/du
+    maps: dict  # (name, K) -> the function mapped over K candidates
+
+
+@lru_cache(maxsize=16)
+def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
+    """Build (once per process and configuration) the roll-out and its linearisation."""
+    rollout = build_rollout(spec, geometry)
+    z0 = ca.SX.sym("z0", rollout.size1_in(0))
+    p = ca.SX.sym("p", rollout.size1_in(1))
+    u = ca.SX.sym("u", rollout.size1_in(2))
+    outs = rollout(z0, p, u)
+    traj, gaps, dy, a_ego, terminal, dy_target = outs
+    jac = ca.jacobian(ca.vertcat(ca.vec(gaps), a_ego, terminal), u)
+    linearised = ca.Function("linearised", [z0, p, u], [*outs, jac])
+    return Functions(rollout, linearised, {})
+
+
+def mapped(fns: Functions, name: str, k: int) -> ca.Function:
+    key = (name, k)
+    if key not in fns.maps:
+        fns.maps[key] = getattr(fns, name).map(k)
+    return fns.maps[key]
+
+
+@dataclass
+class Prediction:
+    """Roll-out of one candidate: arrays over the M simulation steps of the horizon."""
+
+    traj: np.ndarray  # (N+1, 4, M+1): x, y, heading, speed of the ego then each neighbour
+    gaps: np.ndarray  # (N+1, M): bumper gaps to each neighbour then the obstacle [m]
+    dy: np.ndarray  # (N+1, M): lateral offsets y_j - y_ego [m]
+    a_ego: np.ndarray  # (M,) ego accelerations [m/s²]
+    terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
+    dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
+    jac_gaps: np.ndarray | None = None  # (N+1, M, T_n)
+    jac_a: np.ndarray | None = None  # (M, T_n)
+    jac_terminal: np.ndarray | None = None  # (2·(N+2), T_n)
+
+
+def split_outputs(outs, k: int, n_objects: int, m: int, t: int, with_jacobian: bool) -> list[Prediction]:
+    traj, gaps, dy, a_ego, terminal, dy_target = (np.asarray(o) for o in outs[:6])
+    jac = np.asarray(outs[6]) if with_jacobian else None
+    preds = []
+    for c in range(k):
+        p = Prediction(
+            traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
+            gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
+            a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c])
+        if jac is not None:
+            jc = jac[:, c * t:(c + 1) * t]
+            n_gap = n_objects * m
+            # vec() stacks columns: row (step, object) -> reorder to (object, step, u)
+            p.jac_gaps = jc[:n_gap].reshape(m, n_objects, t).transpose(1, 0, 2)
+            p.jac_a = jc[n_gap:n_gap + m]
+            p.jac_terminal = jc[n_gap + m:]
+        preds.append(p)
+    return preds

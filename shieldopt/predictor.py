@@ -1,0 +1,146 @@
+"""The motion predictor: reads the state from the environment and rolls the model out.
+
+`Predictor.snapshot(env)` turns the highway-env state into the model's inputs
+(the ego, its N nearest neighbours with their leaders and held MOBIL
+decisions, the obstacle); `Predictor.predict` evaluates the CasADi roll-out
+for a batch of candidate actions and acceleration corrections in one call.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from shieldopt import scenario
+from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction, functions,
+                             mapped, param_size, slot_size, split_outputs)
+from shieldopt.snapshot import RoadArrays, predicted_target_lane
+
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
+
+
+class StateError(ValueError):
+    """The environment's state cannot be predicted (for example NaN or inf in it)."""
+
+
+@dataclass
+class Snapshot:
+    """The model's inputs at one decision, shared by all candidate actions."""
+
+    z0: np.ndarray  # (4·(N+1),)
+    params: np.ndarray  # (n_p,) with the ego's entries still to be set per candidate
+    neighbours: list  # the N modelled vehicles (None where fewer are near)
+    obstacle: object | None
+    ego_targets: dict[int, tuple[float, int, tuple]]  # action -> (target speed, route, target lane)
+    digest: str  # hash of the inputs, for certificates
+
+    def candidate_params(self, action: int) -> np.ndarray:
+        p = self.params.copy()
+        p[0], p[1] = self.ego_targets[action][:2]
+        return p
+
+
+def ego_target(ego, action: int, network) -> tuple[float, tuple]:
+    """Target speed and lane that MDPVehicle.act(action) would set (before follow_road)."""
+    lane = ego.target_lane_index
+    if action in (LANE_LEFT, LANE_RIGHT):
+        _from, _to, _id = lane
+        n_lanes = len(network.graph[_from][_to])
+        candidate = (_from, _to, int(np.clip(_id + (1 if action == LANE_RIGHT else -1), 0, n_lanes - 1)))
+        if network.get_lane(candidate).is_reachable_from(ego.position):
+            lane = candidate
+    speed = float(ego.target_speed)
+    if action in (FASTER, SLOWER):
+        index = int(ego.speed_to_index(ego.speed)) + (1 if action == FASTER else -1)
+        speed = float(ego.index_to_speed(int(np.clip(index, 0, ego.target_speeds.size - 1))))
+    return speed, lane
+
+
+class Predictor:
+    """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
+
+    def __init__(self, horizon: int = 7, n_neighbours: int = 5) -> None:
+        if horizon < 1 or n_neighbours < 0:
+            raise ValueError(f"horizon must be >= 1 and n_neighbours >= 0, got {horizon}, {n_neighbours}")
+        self.horizon = horizon
+        self.n_neighbours = n_neighbours
+        self._env_key = None
+
+    def _bind(self, env) -> None:
+        base = env.unwrapped
+        c = base.config
+        key = (id(base.road.network), c["simulation_frequency"], c["policy_frequency"])
+        if key != self._env_key:
+            self.geometry = Geometry.from_network(base.road.network)
+            steps = c["simulation_frequency"] // c["policy_frequency"]
+            self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"])
+            self.fns = functions(self.spec, self.geometry)
+            self._env_key = key
+
+    def snapshot(self, env) -> Snapshot:
+        self._bind(env)
+        base = env.unwrapped
+        road, ego, network = base.road, base.vehicle, base.road.network
+        n, g, spec = self.n_neighbours, self.geometry, self.spec
+        neighbours = road.close_objects_to(ego, base.PERCEPTION_DISTANCE, count=n, see_behind=True,
+                                           vehicles_only=True) if n else []
+        neighbours = list(neighbours) + [None] * (n - len(neighbours))
+        obstacle = road.objects[0] if road.objects else None
+        arrays = RoadArrays.of(road, g)
+        ego_i = arrays.index(ego)
+        index_of = {id(o): k for k, o in enumerate(arrays.objects)}
+        slot_of = {index_of[id(v)]: j for j, v in enumerate(neighbours) if v is not None}
+        if obstacle is not None:
+            slot_of[index_of[id(obstacle)]] = n
+
+        z0 = np.zeros(4 * (n + 1))
+        z0[:4] = (ego.position[0], ego.position[1], ego.heading, ego.speed)
+        params = np.zeros(param_size(n))
+        n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
+        for j, v in enumerate(neighbours):
+            base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
+            if v is None:
+                z0[4 * (j + 1):4 * (j + 2)] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0, 0.0)
+                params[base_p + NEIGHBOUR_PARAMS.index("switch_step")] = spec.n_steps
+                continue
+            i = index_of[id(v)]
+            z0[4 * (j + 1):4 * (j + 2)] = (v.position[0], v.position[1], v.heading, v.speed)
+            target_lane, switch = predicted_target_lane(v, arrays, i, network, spec.dt, spec.n_steps)
+            origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
+            params[base_p:base_p + n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0,
+                                            float(v.crashed))
+            for r, route in enumerate((origin, target)):
+                front, _ = arrays.neighbours(i, route, exclude=(ego_i,))
+                slot = params[base_p + n_nb + r * n_slot: base_p + n_nb + (r + 1) * n_slot]
+                if front is None:
+                    continue
+                if front in slot_of:
+                    slot[slot_of[front]] = 1.0
+                else:  # an unmodelled leader, driven at constant speed along the lane
+                    slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front])
+        if obstacle is not None:
+            params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
+        else:
+            params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
+        if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
+            raise StateError("the environment state holds NaN or inf")
+        ego_targets = {}
+        for action in scenario.ACTIONS:
+            speed, lane = ego_target(ego, action, network)
+            ego_targets[action] = (speed, Geometry.route_of(lane), tuple(lane))
+        digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
+        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest)
+
+    def predict(self, snap: Snapshot, actions: list[int], corrections: np.ndarray | None = None,
+                jacobians: bool = False) -> list[Prediction]:
+        """Roll out each action (then IDLE, targets held) with its correction column u."""
+        k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
+        u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
+        z = np.repeat(snap.z0[:, None], k, axis=1)
+        p = np.stack([snap.candidate_params(a) for a in actions], axis=1)
+        fn = mapped(self.fns, "linearised" if jacobians else "rollout", k)
+        outs = fn(z, p, u)
+        return split_outputs(outs, k, self.n_neighbours + 1, m, t, jacobians)

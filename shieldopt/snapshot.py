@@ -1,0 +1,156 @@
+"""A numpy view of the road at one instant, for the predictor's Python side.
+
+The predictor needs, at the start of each horizon, every neighbour's current
+leader and its MOBIL decision. highway-env computes both through
+`Road.neighbour_vehicles`, which loops over all vehicles in Python and costs
+tens of microseconds a call; a MOBIL decision needs four such calls. Here the
+same searches run on arrays of the road's state. They follow the rules of
+`shieldopt.road.MergeRoad.neighbour_vehicles` (lane segments searched, 1 m
+lateral margin) and of `IDMVehicle.acceleration` / `IDMVehicle.mobil`;
+`tests/test_predictor.py` checks them against highway-env on sampled states.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from shieldopt import scenario
+from shieldopt.model import (IDM_COMFORT_ACC_MAX, IDM_COMFORT_ACC_MIN, IDM_DELTA, IDM_DISTANCE_WANTED,
+                                 IDM_TIME_WANTED, LANE_MARGIN, LOWER, NOT_ZERO, RAMP, UPPER, VEHICLE_LENGTH,
+                                 Geometry)
+
+
+def route_centre_y(g: Geometry, x: np.ndarray, route: int) -> np.ndarray:
+    if route == UPPER:
+        return np.full_like(x, g.upper_y)
+    if route == LOWER:
+        return np.full_like(x, g.lower_y)
+    sine = g.sine_mid_y + g.amplitude * np.sin(g.pulsation * (x - g.sine_x0) + g.phase)
+    return np.where(x < g.sine_x0, g.ramp_y, np.where(x < g.sine_x1, sine, g.merge_y))
+
+
+def search_window(g: Geometry, x: float, route: int) -> tuple[float, float]:
+    """x range of the lane segments `MergeRoad.neighbour_vehicles` searches from x (see predictor)."""
+    ext = VEHICLE_LENGTH
+    if route == RAMP:
+        return (-ext if x < g.sine_x1 else g.sine_x0 - ext,
+                g.sine_x1 + ext if x < g.sine_x0 else g.merge_x1 + ext)
+    return (-ext if x < g.merge_x1 else g.sine_x1 - ext,
+            g.merge_x1 + ext if x < g.sine_x1 else g.road_end + ext)
+
+
+def _not_zero(v: float) -> float:
+    if abs(v) > NOT_ZERO:
+        return v
+    return NOT_ZERO if v >= 0 else -NOT_ZERO
+
+
+@dataclass
+class RoadArrays:
+    """State of every vehicle and object on the road, as arrays indexed like `objects`."""
+
+    objects: list
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    target_speed: np.ndarray
+    is_vehicle: np.ndarray
+    geometry: Geometry
+
+    @classmethod
+    def of(cls, road, geometry: Geometry) -> "RoadArrays":
+        objects = list(road.vehicles) + list(road.objects)
+        pos = np.array([o.position for o in objects], dtype=float).reshape(-1, 2)
+        is_vehicle = np.array([isinstance(o, Vehicle) for o in objects])
+        return cls(
+            objects=objects, x=pos[:, 0].copy(), y=pos[:, 1].copy(),
+            heading=np.array([o.heading for o in objects], dtype=float),
+            speed=np.array([o.speed if v else 0.0 for o, v in zip(objects, is_vehicle)], dtype=float),
+            target_speed=np.array([getattr(o, "target_speed", 0.0) for o in objects], dtype=float),
+            is_vehicle=is_vehicle, geometry=geometry)
+
+    def index(self, obj) -> int:
+        return next(k for k, o in enumerate(self.objects) if o is obj)
+
+    def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
+        """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
+        g = self.geometry
+        lo, hi = search_window(g, self.x[i], route)
+        on = (np.abs(self.y - route_centre_y(g, self.x, route)) <= g.lane_width / 2 + LANE_MARGIN)
+        on &= (self.x >= lo) & (self.x < hi)
+        on[i] = False
+        for k in exclude:
+            on[k] = False
+        ahead = on & (self.x >= self.x[i])
+        behind = on & (self.x < self.x[i])
+        front = rear = None
+        if ahead.any():  # ties go to the later object, as highway-env's `s_v <= s_front` does
+            idx = np.flatnonzero(ahead)
+            front = int(idx[len(idx) - 1 - np.argmin(self.x[idx][::-1])])
+        if behind.any():
+            idx = np.flatnonzero(behind)
+            rear = int(idx[np.argmax(self.x[idx])])
+        return front, rear
+
+    def idm(self, i: int | None, front: int | None) -> float:
+        """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
+        if i is None or not self.is_vehicle[i]:
+            return 0.0
+        v = self.speed[i]
+        v0 = min(max(self.target_speed[i], 0.0), self.geometry.speed_limit)
+        acc = IDM_COMFORT_ACC_MAX * (1 - (max(v, 0.0) / abs(_not_zero(v0))) ** IDM_DELTA)
+        if front is not None:
+            d = self.x[front] - self.x[i]
+            v_front = self.speed[front] * math.cos(self.heading[front] - self.heading[i])
+            ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
+            d_star = IDM_DISTANCE_WANTED + v * IDM_TIME_WANTED + v * (v - v_front) / (2 * math.sqrt(ab))
+            acc -= IDM_COMFORT_ACC_MAX * (d_star / _not_zero(d)) ** 2
+        return acc
+
+    def mobil(self, i: int, own_route: int, new_route: int, vehicle: IDMVehicle) -> bool:
+        """IDMVehicle.mobil for object i (no route plan), on these arrays."""
+        new_front, new_rear = self.neighbours(i, new_route)
+        new_rear_a = self.idm(new_rear, new_front)
+        new_rear_pred_a = self.idm(new_rear, i)
+        if new_rear_pred_a < -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            return False
+        old_front, old_rear = self.neighbours(i, own_route)
+        gain = self.idm(i, new_front) - self.idm(i, old_front)
+        gain += vehicle.POLITENESS * (new_rear_pred_a - new_rear_a
+                                      + self.idm(old_rear, old_front) - self.idm(old_rear, i))
+        return gain >= vehicle.LANE_CHANGE_MIN_ACC_GAIN
+
+
+def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int):
+    """The target lane a neighbour holds over the horizon, and the step from which it holds it.
+
+    A lane change under way is kept from step 0. Otherwise MOBIL is evaluated
+    on the current state, as `change_lane_policy` would when its timer next
+    fires; if that is within the horizon and MOBIL recommends a side lane, the
+    change starts at that step.
+    """
+    if vehicle.lane_index != vehicle.target_lane_index or not isinstance(vehicle, IDMVehicle):
+        return vehicle.target_lane_index, 0
+    if not vehicle.enable_lane_change:
+        return vehicle.lane_index, n_steps
+    fire = next((m for m in range(n_steps) if vehicle.timer + m * dt > vehicle.LANE_CHANGE_DELAY), None)
+    if fire is None:
+        return vehicle.lane_index, n_steps
+    own_route = Geometry.route_of(vehicle.lane_index)
+    target = vehicle.lane_index
+    stopped_on_merge_lane = (tuple(vehicle.lane_index) == scenario.MERGE_LANE
+                             and getattr(vehicle, "retry_stopped_merge", False))
+    for lane_index in network.side_lanes(vehicle.lane_index):
+        if not network.get_lane(lane_index).is_reachable_from(vehicle.position):
+            continue
+        if abs(vehicle.speed) < 1 and not stopped_on_merge_lane:
+            continue
+        if arrays.mobil(i, own_route, Geometry.route_of(lane_index), vehicle):
+            target = lane_index
+    return target, (fire if target != vehicle.lane_index else n_steps)
