@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -14,11 +15,19 @@ from shieldopt import config as cfg
 from shieldopt import scenario
 from shieldopt.observation import FastKinematicObservation
 from shieldopt.road import build_road
-from shieldopt.traffic import spawn_vehicles
+from shieldopt.traffic import MergeEgo, spawn_vehicles
 
 HEADWAY_FLOOR = 0.1  # [m] keeps log(d_head / (t_h v)) finite when vehicles touch
 LATERAL_MARGIN = 0.5  # [m] added to the half-widths when deciding that two vehicles overlap laterally
 FINISH_MIN_GAP = 1.0  # [m] a bumper gap below this at the finish line counts as a collision under way
+
+
+class MergeActions(DiscreteMetaAction):
+    """highway-env's five meta-actions, driving a `MergeEgo` (which accepts shield overrides)."""
+
+    @property
+    def vehicle_class(self):
+        return functools.partial(MergeEgo, target_speeds=self.target_speeds)
 
 
 class MergeEnv(AbstractEnv):
@@ -63,7 +72,7 @@ class MergeEnv(AbstractEnv):
     def define_spaces(self) -> None:
         observation_class = FastKinematicObservation if self.config["fast_observation"] else KinematicObservation
         self.observation_type = observation_class(self, **self.observation_settings())
-        self.action_type = DiscreteMetaAction(self, target_speeds=self.config["target_speeds"])
+        self.action_type = MergeActions(self, target_speeds=self.config["target_speeds"])
         # Normalised and clipped, every feature lies in [-1, 1] (presence in {0, 1}).
         self.observation_space = spaces.Box(-1.0, 1.0, self.observation_type.space().shape, np.float32)
         self.action_space = self.action_type.space()
@@ -122,6 +131,8 @@ class MergeEnv(AbstractEnv):
         return obs, reward, terminated, truncated, info
 
     def _check_action(self, action) -> int:
+        if isinstance(action, np.ndarray) and action.size == 1:
+            action = action.reshape(()).item()  # SB3 and vector envs pass 0-d or 1-element arrays
         try:
             value = int(action)
         except (TypeError, ValueError):

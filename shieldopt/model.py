@@ -185,13 +185,18 @@ def _clip(v, lo, hi):
     return ca.fmin(ca.fmax(v, lo), hi)
 
 
+def _asin_clipped(x):
+    """asin(clip(x, -1, 1)), with a zero (not infinite) derivative where the clip saturates."""
+    return ca.if_else(x >= 1, math.pi / 2, ca.if_else(x <= -1, -math.pi / 2, ca.asin(x)))
+
+
 def _steering(g, x, y, psi, v, route):
     lat, lane_heading = _steer_reference(g, x, y, v, route)
-    heading_cmd = ca.asin(_clip(-KP_LATERAL * lat / _not_zero(v), -1, 1))
+    heading_cmd = _asin_clipped(-KP_LATERAL * lat / _not_zero(v))
     heading_ref = lane_heading + _clip(heading_cmd, -math.pi / 4, math.pi / 4)
     err = heading_ref - psi
     rate_cmd = KP_HEADING * ca.atan2(ca.sin(err), ca.cos(err))
-    slip = ca.asin(_clip(VEHICLE_LENGTH / 2 / _not_zero(v) * rate_cmd, -1, 1))
+    slip = _asin_clipped(VEHICLE_LENGTH / 2 / _not_zero(v) * rate_cmd)
     return _clip(ca.atan(2 * ca.tan(slip)), -MAX_STEERING, MAX_STEERING)
 
 
@@ -326,7 +331,7 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
         "rollout", [z0, p_sym, u_sym],
         [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
          ca.vertcat(*terminal), ca.vertcat(*dy_target)],
-        ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"])
+        ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"], {"cse": True})
 
 
 def _lane_distances(g: Geometry, state):
@@ -340,31 +345,74 @@ def _route_centre_y(g: Geometry, x, route):
 
 
 # ------------------------------------------------------------- Python side
+def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
+    """sensitivity(z_ego, p_ego, u) -> (x_ego, a_ego, v_final, dx/du, da/du, dv_final/du).
+
+    The ego part of the roll-out alone, and its derivatives with respect to u.
+    The QP linearises the gaps with these, holding the neighbours on their
+    predicted paths (their IDM reaction to u is left to the nonlinear re-check).
+    """
+    T, M, dt = spec.horizon, spec.n_steps, spec.dt
+    z = ca.SX.sym("z_ego", 4)
+    p = ca.SX.sym("p_ego", len(EGO_PARAMS))
+    u = ca.SX.sym("u", T)
+    state = tuple(z[k] for k in range(4))
+    xs, accs = [], []
+    for m in range(M):
+        acc = KP_A * (p[0] - state[3]) + u[m // spec.steps_per_action]
+        x, y, psi, v = _bicycle(state, _steering(g, *state, p[1]), acc, dt)
+        state = (x, y, psi, ca.fmax(v, 0.0))
+        xs.append(state[0])
+        accs.append(acc)
+    x_e, a_e = ca.vertcat(*xs), ca.vertcat(*accs)
+    return ca.Function("sensitivity", [z, p, u],
+                       [x_e, a_e, state[3], ca.jacobian(x_e, u), ca.jacobian(a_e, u), ca.jacobian(state[3], u)],
+                       {"cse": True})
+
+
 @dataclass(frozen=True)
 class Functions:
     rollout: ca.Function  # (z0, p, u) -> traj, gaps, dy, a_ego, terminal, dy_target
-    linearised: ca.Function  # the same outputs, then d[vec(gaps); a_ego; terminal]/du
+    sensitivity: ca.Function  # (z_ego, p_ego, u) -> ego x, a, final v, and their Jacobians
     maps: dict  # (name, K) -> the function mapped over K candidates
 
 
 @lru_cache(maxsize=16)
 def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
-    """Build (once per process and configuration) the roll-out and its linearisation."""
+    """Build (once per process and configuration) the roll-out and the ego sensitivities."""
     rollout = build_rollout(spec, geometry)
-    z0 = ca.SX.sym("z0", rollout.size1_in(0))
-    p = ca.SX.sym("p", rollout.size1_in(1))
-    u = ca.SX.sym("u", rollout.size1_in(2))
-    outs = rollout(z0, p, u)
-    traj, gaps, dy, a_ego, terminal, dy_target = outs
-    jac = ca.jacobian(ca.vertcat(ca.vec(gaps), a_ego, terminal), u)
-    linearised = ca.Function("linearised", [z0, p, u], [*outs, jac])
-    return Functions(rollout, linearised, {})
+    return Functions(rollout, build_sensitivity(spec, geometry), {})
 
 
-def mapped(fns: Functions, name: str, k: int) -> ca.Function:
+class BufferedFunction:
+    """Calls a casadi.Function through preallocated numpy buffers.
+
+    The ordinary call converts every output through a DM, which costs more than
+    evaluating this model; the buffer interface writes straight into numpy.
+    """
+
+    def __init__(self, fn: ca.Function) -> None:
+        self.fn = fn
+        self._buf, self._trigger = fn.buffer()
+        self._in = [np.zeros(fn.size_in(i), order="F") for i in range(fn.n_in())]
+        self._out = [np.zeros(fn.size_out(i), order="F") for i in range(fn.n_out())]
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a.reshape(-1, order="F")))
+        for i, a in enumerate(self._out):
+            self._buf.set_res(i, memoryview(a.reshape(-1, order="F")))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for dst, src in zip(self._in, args):
+            dst[...] = np.reshape(src, dst.shape, order="F") if np.ndim(src) < 2 else src
+        self._trigger()
+        return [a.copy() for a in self._out]
+
+
+def mapped(fns: Functions, name: str, k: int) -> BufferedFunction:
     key = (name, k)
     if key not in fns.maps:
-        fns.maps[key] = getattr(fns, name).map(k)
+        fn = getattr(fns, name)
+        fns.maps[key] = BufferedFunction(fn if k == 1 else fn.map(k))
     return fns.maps[key]
 
 
@@ -378,26 +426,27 @@ class Prediction:
     a_ego: np.ndarray  # (M,) ego accelerations [m/s²]
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
-    jac_gaps: np.ndarray | None = None  # (N+1, M, T_n)
+    jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
     jac_a: np.ndarray | None = None  # (M, T_n)
-    jac_terminal: np.ndarray | None = None  # (2·(N+2), T_n)
+    jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u
 
 
-def split_outputs(outs, k: int, n_objects: int, m: int, t: int, with_jacobian: bool) -> list[Prediction]:
-    traj, gaps, dy, a_ego, terminal, dy_target = (np.asarray(o) for o in outs[:6])
-    jac = np.asarray(outs[6]) if with_jacobian else None
-    preds = []
-    for c in range(k):
-        p = Prediction(
-            traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
-            gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
-            a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c])
-        if jac is not None:
-            jc = jac[:, c * t:(c + 1) * t]
-            n_gap = n_objects * m
-            # vec() stacks columns: row (step, object) -> reorder to (object, step, u)
-            p.jac_gaps = jc[:n_gap].reshape(m, n_objects, t).transpose(1, 0, 2)
-            p.jac_a = jc[n_gap:n_gap + m]
-            p.jac_terminal = jc[n_gap + m:]
-        preds.append(p)
-    return preds
+def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
+    traj, gaps, dy, a_ego, terminal, dy_target = (np.asarray(o) for o in outs)
+    return [Prediction(traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
+                       gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
+                       a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c])
+            for c in range(k)]
+
+
+def attach_sensitivities(preds: list[Prediction], outs, t: int) -> None:
+    """Gap Jacobians from the ego sensitivities: d|x_j − x_e|/du = −sign(x_j − x_e)·dx_e/du."""
+    jx, ja, jv = (np.asarray(o) for o in outs[3:])
+    for c, p in enumerate(preds):
+        dx_du = jx[:, c * t:(c + 1) * t]  # (M, T)
+        sign = np.sign(p.traj[:, 0, 1:][1:] - p.traj[0, 0, 1:])  # (N, M) neighbours
+        obstacle_sign = np.sign(p.terminal[-1])
+        signs = np.vstack([sign, np.full((1, sign.shape[1]), obstacle_sign)])
+        p.jac_gaps = -signs[:, :, None] * dx_du[None, :, :]
+        p.jac_a = ja[:, c * t:(c + 1) * t]
+        p.jac_v_ego = jv[:, c * t:(c + 1) * t].reshape(-1)

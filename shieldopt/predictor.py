@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction, functions,
-                             mapped, param_size, slot_size, split_outputs)
+from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction,
+                             attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
 from shieldopt.snapshot import RoadArrays, predicted_target_lane
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -136,11 +136,17 @@ class Predictor:
 
     def predict(self, snap: Snapshot, actions: list[int], corrections: np.ndarray | None = None,
                 jacobians: bool = False) -> list[Prediction]:
-        """Roll out each action (then IDLE, targets held) with its correction column u."""
+        """Roll out each action (then IDLE, targets held) with its correction column u.
+
+        With `jacobians`, each prediction also carries the gap and acceleration
+        Jacobians with respect to u at that correction.
+        """
         k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
         z = np.repeat(snap.z0[:, None], k, axis=1)
         p = np.stack([snap.candidate_params(a) for a in actions], axis=1)
-        fn = mapped(self.fns, "linearised" if jacobians else "rollout", k)
-        outs = fn(z, p, u)
-        return split_outputs(outs, k, self.n_neighbours + 1, m, t, jacobians)
+        preds = split_rollouts(mapped(self.fns, "rollout", k)(z, p, u), k, self.n_neighbours + 1, m)
+        if jacobians:
+            outs = mapped(self.fns, "sensitivity", k)(z[:4], p[:len(EGO_PARAMS)], u)
+            attach_sensitivities(preds, outs, t)
+        return preds

@@ -75,15 +75,18 @@ class RoadArrays:
             target_speed=np.array([getattr(o, "target_speed", 0.0) for o in objects], dtype=float),
             is_vehicle=is_vehicle, geometry=geometry)
 
+    def __post_init__(self) -> None:
+        g = self.geometry
+        reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+        self._on_route = {r: np.abs(self.y - route_centre_y(g, self.x, r)) <= reach for r in (UPPER, LOWER, RAMP)}
+
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)
 
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
-        g = self.geometry
-        lo, hi = search_window(g, self.x[i], route)
-        on = (np.abs(self.y - route_centre_y(g, self.x, route)) <= g.lane_width / 2 + LANE_MARGIN)
-        on &= (self.x >= lo) & (self.x < hi)
+        lo, hi = search_window(self.geometry, self.x[i], route)
+        on = self._on_route[route] & (self.x >= lo) & (self.x < hi)
         on[i] = False
         for k in exclude:
             on[k] = False

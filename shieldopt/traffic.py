@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import MDPVehicle
 
 from shieldopt import scenario
 
@@ -30,6 +31,38 @@ class MergeHDV(IDMVehicle):
             left = (*scenario.MERGE_LANE[:2], scenario.MERGE_LANE[2] - 1)
             if self.mobil(left):
                 self.target_lane_index = left
+
+
+class MergeEgo(MDPVehicle):
+    """highway-env's MDPVehicle whose speed controller accepts a shield's override.
+
+    For one policy step the shield may add a correction to the nominal
+    acceleration (the optimisation shield's u_0) or command a fixed braking
+    acceleration (the fallback). The ego never reverses: braking stops it.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.acceleration_correction = 0.0  # [m/s²] added to the speed controller's output
+        self.braking: float | None = None  # [m/s²] when set, replaces the speed controller's output
+
+    def set_override(self, correction: float = 0.0, braking: float | None = None) -> None:
+        if not np.isfinite(correction) or (braking is not None and not np.isfinite(braking)):
+            raise ValueError(f"acceleration override must be finite, got {correction}, {braking}")
+        self.acceleration_correction, self.braking = float(correction), braking
+
+    def clear_override(self) -> None:
+        self.acceleration_correction, self.braking = 0.0, None
+
+    def speed_control(self, target_speed: float) -> float:
+        if self.braking is not None:
+            return self.braking
+        return super().speed_control(target_speed) + self.acceleration_correction
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
 
 
 HDV_PARAMETERS = {

@@ -1,0 +1,67 @@
+"""Margin certificates (SPEC §3): what each shield decision claims, as JSON-ready data.
+
+A certified decision claims: under the nominal IDM/MOBIL model, executing the
+chosen action (then IDLE, every target held) with the certified acceleration
+correction keeps every gap to the modelled neighbours and the obstacle at or
+above `margin` over the horizon. `shieldopt.recheck` tests that claim against
+highway-env's own simulation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+
+@dataclass
+class CandidateResult:
+    """How one candidate action fared."""
+
+    action: int
+    nominal_margin: float  # minimum gap with u = 0 [m], capped at t_cap
+    margin: float  # re-checked minimum gap with the certified correction [m]
+    terminal_ok: bool  # the terminal safe-stop condition holds in the re-check
+    status: str  # "nominal" (no QP needed), "heuristic", or OSQP's status of the best solve
+    optimised_t: float | None = None  # t* of the QP [m]
+    iterations: int = 0  # OSQP iterations, summed over the SQP iterations
+    solve_ms: float = 0.0  # OSQP time, summed [ms]
+    binding: list[int] | None = None  # [object, simulation step] of the minimum gap; object N is the obstacle
+    first_violation_step: int | None = None  # first simulation step with a gap below d_min
+    correction: list[float] = field(default_factory=list)  # u* per policy step [m/s²]
+    certified: bool = False
+
+
+@dataclass
+class Certificate:
+    """One per decision. `to_dict()` is what `info["shield"]` holds."""
+
+    step: int
+    state_digest: str
+    shield: str
+    horizon: int
+    d_min: float
+    proposed: int
+    executed: int
+    intervened: bool  # the executed action differs from the proposed one, or is braked
+    certified: bool
+    margin: float | None  # the certified minimum gap [m]; None when uncertified
+    correction: list[float]  # the executed plan's correction per policy step [m/s²]
+    braking: float | None  # fallback braking acceleration [m/s²], if any
+    candidates: list[CandidateResult]
+    solve_ms: float  # wall time of the whole decision [ms]
+    reason: str = ""  # why a decision is uncertified, when it is
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return _finite(d)
+
+
+def _finite(obj):
+    """JSON has no inf or NaN: map them to None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj

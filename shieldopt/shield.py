@@ -1,0 +1,352 @@
+"""The two shields of SPEC §3 behind one interface.
+
+    shield = Shield(kind="optimisation", horizon=7)
+    decision = shield.certify_action(env, proposed_action)
+
+* "heuristic" (the paper's): predict the proposed action; if no gap falls
+  below d_min, keep it; otherwise take the action whose predicted minimum gap
+  is largest (Eq. 9).
+* "optimisation" (this project's): the proposed action is kept, unchanged, if
+  its nominal roll-out is certified. Otherwise each candidate action gets a
+  small QP over an acceleration correction u that maximises its minimum gap,
+  under acceleration bounds and a terminal safe-stop constraint, linearised
+  from the CasADi model and re-checked on the nonlinear model (a few SQP
+  iterations). The proposed action is kept if certified; else the certified
+  action with the largest margin; else the fallback: the candidate whose
+  predicted collision comes latest (then the largest gap), braking at a_min,
+  uncertified. The shield never raises on a bad state.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+from shieldopt import scenario
+from shieldopt.certificate import CandidateResult, Certificate
+from shieldopt.model import VEHICLE_WIDTH, Prediction
+from shieldopt.predictor import IDLE, Predictor, StateError
+from shieldopt.qp import MarginQP
+
+KINDS = ("heuristic", "optimisation")
+ACTIONS = tuple(scenario.ACTIONS)
+
+
+@dataclass(frozen=True)
+class ShieldSettings:
+    """Settings of both shields. Units in brackets."""
+
+    horizon: int = 7  # T_n [policy steps]
+    n_neighbours: int = 5  # N modelled neighbours, the same selection as the observation
+    d_min: float = 0.0  # a gap below this is a predicted collision [m]
+    lateral_margin: float = 0.5  # gaps count while |Δy| < vehicle width + this [m]
+    t_cap: float = 30.0  # cap on the optimised minimum gap, keeps the QP bounded [m]
+    epsilon: float = 0.05  # weight of (1/2)·||u||² against the minimum gap [m/(m/s²)²]
+    a_min: float = -6.0  # lowest total ego acceleration; also the fallback braking [m/s²]
+    a_max: float = 3.0  # highest total ego acceleration a correction may ask for [m/s²]
+    leader_braking: float = 6.0  # braking a leader is assumed capable of, b_j [m/s²]
+    sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
+    backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
+    tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
+    osqp_max_iter: int = 1000
+    osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
+
+    def __post_init__(self) -> None:
+        checks = {
+            "horizon": self.horizon >= 1, "n_neighbours": self.n_neighbours >= 0,
+            "d_min": math.isfinite(self.d_min), "lateral_margin": self.lateral_margin >= 0,
+            "t_cap": self.t_cap > self.d_min, "epsilon": self.epsilon > 0,
+            "a_min": self.a_min < 0, "a_max": self.a_max > 0, "leader_braking": self.leader_braking > 0,
+            "sqp_iterations": self.sqp_iterations >= 1, "backoff": self.backoff >= 0, "tie_tolerance": self.tie_tolerance >= 0,
+            "osqp_max_iter": self.osqp_max_iter >= 1, "osqp_eps": self.osqp_eps > 0,
+        }
+        for name, ok in checks.items():
+            value = getattr(self, name)
+            if not ok or (isinstance(value, float) and not math.isfinite(value)):
+                raise ValueError(f"bad value for shield setting {name!r}: {value!r}")
+
+    @classmethod
+    def create(cls, **settings) -> "ShieldSettings":
+        known = {f.name: f.type for f in fields(cls)}
+        unknown = sorted(set(settings) - set(known))
+        if unknown:
+            raise ValueError(f"unknown shield setting(s) {unknown}; known: {sorted(known)}")
+        for name, value in settings.items():
+            expected = int if known[name] == "int" else float
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                    expected is int and not float(value).is_integer()):
+                raise ValueError(f"bad value for shield setting {name!r}: {value!r}")
+            settings[name] = expected(value)
+        return cls(**settings)
+
+
+@dataclass
+class Decision:
+    action: int  # the action to execute
+    correction: float  # acceleration correction for this policy step [m/s²]; 0 for none
+    braking: float | None  # fallback braking acceleration [m/s²], or None
+    certificate: Certificate
+
+
+@dataclass
+class _Assessment:
+    margin: float
+    binding: list[int] | None
+    first_violation: int | None
+    terminal_ok: bool
+    overlap: np.ndarray
+    leaders: np.ndarray
+    slack: np.ndarray
+
+
+class Shield:
+    """A shield of the given kind; one per environment (it keeps warm-started solvers)."""
+
+    def __init__(self, kind: str = "optimisation", horizon: int = 7, **settings) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown shield kind {kind!r}; expected one of {list(KINDS)}")
+        self.kind = kind
+        self.settings = ShieldSettings.create(horizon=horizon, **settings)
+        self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours)
+        self._qps: dict[int, MarginQP] | None = None
+        self.steps = 0
+
+    # ------------------------------------------------------------- interface
+    def reset(self) -> None:
+        self.steps = 0
+
+    def certify_action(self, env, proposed, preference=None) -> Decision:
+        """Decide what to execute instead of (or as) `proposed`; never raises on a bad state.
+
+        `preference`, optional, orders the actions from most to least preferred
+        (for example by policy probability); it breaks ties between margins.
+        """
+        start = time.perf_counter()
+        proposed = _as_action(proposed)
+        order = _preference_order(proposed, preference)
+        step = self.steps
+        self.steps += 1
+        try:
+            snap = self.predictor.snapshot(env)
+        except StateError as exc:
+            return self._fallback_without_prediction(step, proposed, str(exc), start)
+        if self.kind == "heuristic":
+            chosen, candidates = self._heuristic(snap, proposed, order)
+        else:
+            chosen, candidates = self._optimisation(snap, proposed, order)
+        return self._decide(step, snap.digest, proposed, chosen, candidates, start)
+
+    # ------------------------------------------------------------ assessment
+    def assess(self, pred: Prediction) -> _Assessment:
+        """Minimum gap, its binding pair, the first violation and the terminal condition of a roll-out."""
+        s = self.settings
+        overlap = np.abs(pred.dy) < VEHICLE_WIDTH + s.lateral_margin
+        masked = np.where(overlap, pred.gaps, np.inf)
+        flat = int(np.argmin(masked))
+        j, m = divmod(flat, masked.shape[1])
+        margin = float(min(masked[j, m], s.t_cap))
+        binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
+        violations = np.flatnonzero((overlap & (pred.gaps < s.d_min)).any(axis=0))
+        first = int(violations[0]) + 1 if violations.size else None
+        slack, leaders = self.terminal_slack(pred, overlap)
+        terminal_ok = bool(np.all(slack[leaders] >= -1e-6))
+        return _Assessment(margin, binding, first, terminal_ok, overlap, leaders, slack)
+
+    def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
+        """RSS-style slack gap_T − (v_e²/2b_e − v_j²/2b_j) per object, and which objects are leaders.
+
+        A leader is ahead at the end of the horizon and either still overlaps the
+        ego laterally or lies on the ego's target lane.
+        """
+        s = self.settings
+        v_e = pred.terminal[0]
+        v_j = pred.terminal[2::2]
+        dx = pred.terminal[3::2]
+        width = VEHICLE_WIDTH + s.lateral_margin
+        leaders = (dx > 0) & (overlap[:, -1] | (np.abs(pred.dy_target) < width))
+        b_e = -s.a_min
+        slack = pred.gaps[:, -1] - (v_e ** 2 / (2 * b_e) - v_j ** 2 / (2 * s.leader_braking))
+        return slack, leaders
+
+    def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
+        return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,
+                               terminal_ok=nominal.terminal_ok, status=status, binding=nominal.binding,
+                               first_violation_step=nominal.first_violation,
+                               correction=[0.0] * self.settings.horizon)
+
+    # -------------------------------------------------------------- heuristic
+    def _heuristic(self, snap, proposed, order):
+        d_min = self.settings.d_min
+        first = self.assess(self.predictor.predict(snap, [proposed])[0])
+        cand = self._candidate(proposed, first, "heuristic")
+        cand.certified = first.first_violation is None and first.margin >= d_min
+        if cand.certified:
+            return cand, [cand]
+        others = [a for a in ACTIONS if a != proposed]
+        results = [cand]
+        for a, pred in zip(others, self.predictor.predict(snap, others)):
+            c = self._candidate(a, self.assess(pred), "heuristic")
+            c.certified = c.first_violation_step is None and c.margin >= d_min
+            results.append(c)
+        return _best(results, order, self.settings.tie_tolerance, certified_only=False), results
+
+    # ----------------------------------------------------------- optimisation
+    def _optimisation(self, snap, proposed, order):
+        s = self.settings
+        first = self.assess(self.predictor.predict(snap, [proposed])[0])
+        if first.first_violation is None and first.margin >= s.d_min and first.terminal_ok:
+            cand = self._candidate(proposed, first, "nominal")
+            cand.certified = True
+            return cand, [cand]
+        # Minimal intervention: try to certify the proposed action with a correction first.
+        results = self._solve(snap, [proposed])
+        if results[0].certified:
+            return results[0], results
+        results += self._solve(snap, [a for a in ACTIONS if a != proposed])
+        chosen = _best(results, order, s.tie_tolerance, certified_only=True)
+        if chosen is None:  # fallback: latest predicted collision, then largest gap
+            chosen = _best(results, order, s.tie_tolerance, certified_only=False)
+        return chosen, results
+
+    def _qp(self, action: int) -> MarginQP:
+        if self._qps is None:
+            s = self.settings
+            osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, max_iter=s.osqp_max_iter,
+                                 eps_abs=s.osqp_eps, eps_rel=s.osqp_eps)
+            self._qps = {a: MarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
+                         for a in ACTIONS}
+        return self._qps[action]
+
+    def _solve(self, snap, actions: list[int]) -> list[CandidateResult]:
+        """SQP over the correction u for each of `actions`, batched through the model."""
+        s = self.settings
+        T, k = s.horizon, len(actions)
+        per = self.predictor.spec.steps_per_action
+        u_lin = np.zeros((T, k))
+        preds = self.predictor.predict(snap, actions, u_lin, jacobians=True)
+        nominal = [self.assess(p) for p in preds]
+        a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible
+        a_hi = [np.maximum(s.a_max, p.a_ego) for p in preds]
+        results = []
+        for a, n in zip(actions, nominal):
+            r = self._candidate(a, n, "not solved")
+            r.certified = n.first_violation is None and n.margin >= s.d_min and n.terminal_ok
+            results.append(r)
+        current = list(nominal)
+        live = list(range(k))
+        for it in range(s.sqp_iterations):
+            u_new = u_lin.copy()
+            solved = []
+            for c in live:
+                p, a = preds[c], current[c]
+                # Terminal slack gap_T − v_e²/(2 b_e) + v_j²/(2 b_j), leaders held on their paths.
+                jac_slack = p.jac_gaps[:, -1, :] - (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
+                # The QP sees the gaps at the end of each policy step and the acceleration at its
+                # start; the nonlinear re-check below covers every simulation step.
+                ends, starts = slice(per - 1, None, per), slice(0, None, per)
+                qp = self._qp(actions[c]).solve(
+                    gaps=p.gaps[:, ends], jac_gaps=p.jac_gaps[:, ends], active=a.overlap[:, ends],
+                    a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[c][starts], a_hi=a_hi[c][starts],
+                    t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, leaders=a.leaders,
+                    u_lin=u_lin[:, c])
+                r = results[c]
+                r.iterations += qp.iterations
+                r.solve_ms += qp.solve_ms
+                r.status = qp.status
+                if qp.status != "solved":
+                    continue
+                u_new[:, c] = qp.u
+                solved.append((c, qp))
+            if not solved:
+                break
+            last = it == s.sqp_iterations - 1
+            cols = [c for c, _ in solved]
+            rechecked = self.predictor.predict(snap, [actions[c] for c in cols], u_new[:, cols],
+                                               jacobians=not last)
+            for (c, qp), pred in zip(solved, rechecked):
+                check = self.assess(pred)
+                r = results[c]
+                ok = check.first_violation is None and check.margin >= s.d_min and check.terminal_ok
+                r.optimised_t = qp.t
+                if (ok and not r.certified) or (ok == r.certified and check.margin > r.margin):
+                    r.certified = ok
+                    r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
+                    r.first_violation_step = check.first_violation
+                    r.correction = [float(x) for x in qp.u]
+                preds[c], current[c] = pred, check
+            u_lin = u_new
+            live = [c for c in cols if not results[c].certified]  # iterate only where it can still help
+            if not live:
+                break
+        return results
+
+    # --------------------------------------------------------------- decision
+    def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start) -> Decision:
+        s = self.settings
+        certified = chosen.certified
+        braking = None if certified else s.a_min
+        correction = chosen.correction[0] if certified and chosen.correction else 0.0
+        reason = "" if certified else "no candidate is certified; braking at a_min"
+        if self.kind == "heuristic":
+            braking, correction = None, 0.0  # the paper's shield substitutes actions only
+            reason = "" if certified else "no candidate keeps every predicted gap above d_min"
+        cert = Certificate(
+            step=step, state_digest=digest, shield=self.kind, horizon=s.horizon, d_min=s.d_min,
+            proposed=proposed, executed=chosen.action,
+            intervened=chosen.action != proposed or braking is not None or abs(correction) > 1e-9,
+            certified=certified, margin=chosen.margin if certified else None,
+            correction=list(chosen.correction) if certified else [0.0] * s.horizon, braking=braking,
+            candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason)
+        return Decision(chosen.action, correction, braking, cert)
+
+    def _fallback_without_prediction(self, step, proposed, reason, start) -> Decision:
+        s = self.settings
+        braking = s.a_min if self.kind == "optimisation" else None
+        action = IDLE if self.kind == "optimisation" else proposed
+        cert = Certificate(step=step, state_digest="", shield=self.kind, horizon=s.horizon, d_min=s.d_min,
+                           proposed=proposed, executed=action, intervened=braking is not None or action != proposed,
+                           certified=False, margin=None, correction=[0.0] * s.horizon, braking=braking,
+                           candidates=[], solve_ms=(time.perf_counter() - start) * 1e3, reason=reason)
+        return Decision(action, 0.0, braking, cert)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, **asdict(self.settings)}
+
+
+def _as_action(action) -> int:
+    if isinstance(action, np.ndarray) and action.size == 1:
+        action = action.reshape(()).item()
+    try:
+        value = int(action)
+    except (TypeError, ValueError):
+        raise ValueError(f"action must be an integer in 0..{len(ACTIONS) - 1}, got {action!r}") from None
+    if value != action or value not in ACTIONS:
+        raise ValueError(f"action must be an integer in 0..{len(ACTIONS) - 1}, got {action!r}")
+    return value
+
+
+def _preference_order(proposed: int, preference) -> list[int]:
+    order = [proposed]
+    for a in list(preference or []) + list(ACTIONS):
+        a = int(a)
+        if a not in order and a in ACTIONS:
+            order.append(a)
+    return order
+
+
+def _best(results: list[CandidateResult], order: list[int], tie: float, certified_only: bool):
+    """The best candidate: certified first, then latest first violation, then largest margin, then preference."""
+    pool = [r for r in results if r.certified] if certified_only else list(results)
+    if not pool:
+        return None
+
+    def key(r: CandidateResult):
+        latest = math.inf if r.first_violation_step is None else r.first_violation_step
+        return (r.certified, latest, r.margin)
+
+    top = max(key(r) for r in pool)
+    tied = [r for r in pool if key(r)[:2] == top[:2] and key(r)[2] >= top[2] - tie]
+    return min(tied, key=lambda r: order.index(r.action))
