@@ -61,7 +61,8 @@ EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
 # obstacle, or an unmodelled vehicle driving at constant speed.
-SLOT_PARAMS = ("external", "external_x", "external_speed")
+SLOT_PARAMS = ("external", "external_x", "external_speed", "external_target_speed",
+               "external_has_leader", "external_leader_x", "external_leader_speed")
 
 
 def slot_size(n: int) -> int:
@@ -219,18 +220,30 @@ def _idm(me, v0, leader_d, leader_v_along, has_leader):
     return free - ca.if_else(has_leader, braking, 0.0)
 
 
-def _slot_candidate(slot, neighbours, nb, obstacle, me, t):
+def _slot_candidate(slot, external_state, neighbours, nb, obstacle, me):
     """The leader candidate that a slot selects, as (x, y, present, speed along my heading)."""
     n = len(neighbours)
-    w, external, ext_x, ext_v = slot[:n + 1], slot[n + 1], slot[n + 2], slot[n + 3]
+    w, external = slot[:n + 1], slot[n + 1]
+    ext_x, ext_v = external_state
     obs_x, obs_y, obs_present = obstacle
-    x = sum(w[j] * neighbours[j][0] for j in range(n)) + w[n] * obs_x + external * (ext_x + ext_v * t)
-    # An unmodelled leader stays where it was found: on the lane searched (y is taken from `me`).
+    x = sum(w[j] * neighbours[j][0] for j in range(n)) + w[n] * obs_x + external * ext_x
+    # An unmodelled leader stays on the lane where it was found (its y is taken as mine).
     y = sum(w[j] * neighbours[j][1] for j in range(n)) + w[n] * obs_y + external * me[1]
     heading = sum(w[j] * neighbours[j][2] for j in range(n))
     speed = sum(w[j] * neighbours[j][3] for j in range(n)) + external * ext_v
     present = sum(w[j] * nb[j]["present"] for j in range(n)) + w[n] * obs_present + external
     return x, y, present, speed * ca.cos(heading - me[2])
+
+
+def _external_step(slot, state, t, g: Geometry, dt: float):
+    """An unmodelled leader drives IDM along its lane behind its own leader, held at constant speed."""
+    n1 = slot.numel() - len(SLOT_PARAMS)
+    _, _, _, v0, has_leader, lead_x0, lead_v = (slot[n1 + k] for k in range(len(SLOT_PARAMS)))
+    x, v = state
+    me = (x, 0.0, 0.0, v)
+    acc = _clip(_idm(me, ca.fmin(v0, g.speed_limit), lead_x0 + lead_v * t - x, lead_v, has_leader > 0.5),
+                -IDM_ACC_MAX, IDM_ACC_MAX)
+    return x + v * dt, v + acc * dt
 
 
 def _leader(g, me, candidates, route):
@@ -283,6 +296,8 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
     obstacle = (obs_x, obs_y, obs_present)
 
     states = [tuple(z0[4 * i + k] for k in range(4)) for i in range(n + 1)]
+    n_w = n + 1  # one-hot weights before SLOT_PARAMS
+    externals = [[(slot[n_w + 1], slot[n_w + 2]) for slot in slots[i]] for i in range(n)]
     traj = [ca.vertcat(*[s for st in states for s in st])]
     gaps, dys, a_ego = [], [], []
     for m in range(M):
@@ -297,7 +312,8 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
             target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
             ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
             ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along)
-            slot_cands = [_slot_candidate(slot, states[1:], nb, obstacle, me, m * dt) for slot in slots[i]]
+            slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
+                          for slot, ext in zip(slots[i], externals[i])]
             v0 = ca.fmin(q["target_speed"], g.speed_limit)
             acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]], target))
             # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
@@ -311,6 +327,8 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
             crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
             new_states.append(_bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt))
         states = new_states
+        externals = [[_external_step(slot, ext, m * dt, g, dt) for slot, ext in zip(slots[i], externals[i])]
+                     for i in range(n)]
         traj.append(ca.vertcat(*[s for st in states for s in st]))
         ego = states[0]
         row_gap = [ca.fabs(states[1 + i][0] - ego[0]) - (VEHICLE_LENGTH + nb[i]["length"]) / 2 for i in range(n)]

@@ -44,8 +44,14 @@ class Snapshot:
 
 
 def ego_target(ego, action: int, network) -> tuple[float, tuple]:
-    """Target speed and lane that MDPVehicle.act(action) would set (before follow_road)."""
+    """Target speed and lane that MDPVehicle.act(action) would set.
+
+    As in ControlledVehicle.act, `follow_road` runs first: near a segment's end
+    the target moves to the next segment, whose lanes may not be reachable yet.
+    """
     lane = ego.target_lane_index
+    if network.get_lane(lane).after_end(ego.position):
+        lane = network.next_lane(lane, route=None, position=ego.position)
     if action in (LANE_LEFT, LANE_RIGHT):
         _from, _to, _id = lane
         n_lanes = len(network.graph[_from][_to])
@@ -85,9 +91,11 @@ class Predictor:
         base = env.unwrapped
         road, ego, network = base.road, base.vehicle, base.road.network
         n, g, spec = self.n_neighbours, self.geometry, self.spec
-        neighbours = road.close_objects_to(ego, base.PERCEPTION_DISTANCE, count=n, see_behind=True,
-                                           vehicles_only=True) if n else []
-        neighbours = list(neighbours) + [None] * (n - len(neighbours))
+        ego_targets = {}
+        for action in scenario.ACTIONS:
+            speed, lane = ego_target(ego, action, network)
+            ego_targets[action] = (speed, Geometry.route_of(lane), tuple(lane))
+        neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()})
         obstacle = road.objects[0] if road.objects else None
         arrays = RoadArrays.of(road, g)
         ego_i = arrays.index(ego)
@@ -119,20 +127,35 @@ class Predictor:
                     continue
                 if front in slot_of:
                     slot[slot_of[front]] = 1.0
-                else:  # an unmodelled leader, driven at constant speed along the lane
-                    slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front])
+                else:  # an unmodelled leader: IDM behind its own leader, held at constant speed
+                    ahead, _ = arrays.neighbours(front, route)
+                    slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front], arrays.target_speed[front],
+                                    float(ahead is not None), arrays.x[ahead] if ahead is not None else 0.0,
+                                    arrays.speed[ahead] if ahead is not None else 0.0)
         if obstacle is not None:
             params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
         else:
             params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
         if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
             raise StateError("the environment state holds NaN or inf")
-        ego_targets = {}
-        for action in scenario.ACTIONS:
-            speed, lane = ego_target(ego, action, network)
-            ego_targets[action] = (speed, Geometry.route_of(lane), tuple(lane))
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest)
+
+    def select_neighbours(self, base, target_lanes: set[int]) -> list:
+        """The N nearest vehicles, by longitudinal distance, within the perception distance.
+
+        The observation's rule (the ego's lane and the adjacent ones), extended
+        to the lanes that the candidate actions lead to: a merging ego must see
+        the traffic beside the lane it merges into.
+        """
+        ego, n = base.vehicle, self.n_neighbours
+        lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
+        near = [v for v in base.road.vehicles if v is not ego
+                and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE
+                and min(abs(scenario.lane_number(v.lane_index) - lane) for lane in lanes) <= 1]
+        near.sort(key=lambda v: abs(ego.lane_distance_to(v)))
+        near = near[:n]
+        return near + [None] * (n - len(near))
 
     def predict(self, snap: Snapshot, actions: list[int], corrections: np.ndarray | None = None,
                 jacobians: bool = False) -> list[Prediction]:

@@ -14,9 +14,11 @@ class ShieldWrapper(gymnasium.Wrapper):
     rewards and replay buffers see what actually ran (the paper's Algorithm 1).
     """
 
-    def __init__(self, env: gymnasium.Env, shield: Shield) -> None:
+    def __init__(self, env: gymnasium.Env, shield: Shield, on_decision=None) -> None:
+        """`on_decision(env, decision)`, optional, runs after each decision and before the step."""
         super().__init__(env)
         self.shield = shield
+        self.on_decision = on_decision
         self.last_decision = None
 
     def reset(self, **kwargs):
@@ -26,6 +28,8 @@ class ShieldWrapper(gymnasium.Wrapper):
 
     def step(self, action):
         decision = self.shield.certify_action(self.env, action)
+        if self.on_decision is not None:
+            self.on_decision(self.env, decision)
         ego = self.env.unwrapped.vehicle
         ego.set_override(decision.correction, decision.braking)
         try:

@@ -1,0 +1,78 @@
+"""Independent re-check of a certificate against highway-env's own vehicle models.
+
+From a copy of the road, the certified plan (the executed action, then IDLE,
+with the certified acceleration correction at each policy step) is simulated
+by highway-env's `act`/`step` of every vehicle, the CasADi model playing no
+part. The smallest bumper gap to any vehicle or object that overlaps the ego
+laterally is compared with the certificate's claimed margin. Collision
+handling is left out of the copy (a collision shows as a negative gap).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import numpy as np
+
+from shieldopt import scenario
+from shieldopt.model import VEHICLE_WIDTH
+
+DEFAULT_TOLERANCE = 0.5  # [m] a certificate is violated when the simulated gap falls this far short
+
+
+@dataclass
+class RecheckResult:
+    min_gap: float  # smallest simulated gap over the horizon [m] (inf if nothing overlapped)
+    step: int | None  # simulation step where it occurred
+    violated: bool  # certified, and min_gap < margin − tolerance
+
+
+def copy_road(road):
+    """A deep copy of the road and its vehicles that shares the (immutable) lane network."""
+    return copy.deepcopy(road, memo={id(road.network): road.network})
+
+
+def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None) -> np.ndarray:
+    """Per simulation step, the smallest gap to an overlapping object, under highway-env's models."""
+    base = env.unwrapped
+    road = copy_road(base.road)
+    ego = road.vehicles[base.road.vehicles.index(base.vehicle)]
+    c = base.config
+    per = c["simulation_frequency"] // c["policy_frequency"]
+    dt = 1.0 / c["simulation_frequency"]
+    others = [v for v in road.vehicles if v is not ego] + list(road.objects)
+    gaps = []
+    for k in range(horizon):
+        ego.set_override(float(correction[k]) if correction is not None else 0.0, braking if k == 0 else None)
+        for s in range(per):
+            if k == 0 and s == 0:
+                ego.act(scenario.ACTIONS[action])
+            for v in road.vehicles:
+                v.act()
+            for v in road.vehicles:
+                v.step(dt)
+            gaps.append(_min_gap(ego, others, lateral_margin))
+    ego.clear_override()
+    return np.array(gaps)
+
+
+def _min_gap(ego, others, lateral_margin: float) -> float:
+    return min((_gap(ego, o, lateral_margin) for o in others), default=np.inf)
+
+
+def _gap(ego, o, lateral_margin: float) -> float:
+    if abs(o.position[1] - ego.position[1]) >= VEHICLE_WIDTH + lateral_margin:
+        return np.inf
+    return abs(o.position[0] - ego.position[0]) - (ego.LENGTH + o.LENGTH) / 2
+
+
+def recheck(env, certificate: dict, lateral_margin: float, tolerance: float = DEFAULT_TOLERANCE) -> RecheckResult:
+    """Re-check one certificate (as in info["shield"]) from the env's current, pre-step state."""
+    gaps = simulate_gaps(env, certificate["executed"], certificate["correction"], certificate["horizon"],
+                         lateral_margin, braking=certificate.get("braking"))
+    k = int(np.argmin(gaps)) if gaps.size else None
+    min_gap = float(gaps[k]) if k is not None else np.inf
+    claimed = certificate.get("margin")
+    violated = bool(certificate["certified"] and claimed is not None and min_gap < claimed - tolerance)
+    return RecheckResult(min_gap, None if k is None else k + 1, violated)
