@@ -50,6 +50,29 @@ def build_parser() -> argparse.ArgumentParser:
                       help="output GIF (default: results/demo.gif)")
     demo.add_argument("--max-steps", type=_positive_int, default=300,
                       help="policy steps before the episode is cut (default: 300)")
+    verify = sub.add_parser(
+        "verify", help="run a policy under a shield and check every margin certificate",
+        description="Run episodes of a policy under a shield, re-check every decision's margin "
+                    "certificate against highway-env's own simulation, print a table per mode and write "
+                    "certificates.jsonl and summary.json. Exit status: 0 no certificate violated, "
+                    "1 some certificate violated, 2 bad input.")
+    verify.add_argument("--mode", choices=[*sorted(MODES), "all"], default="all",
+                        help="traffic mode, or all three (default: all)")
+    verify.add_argument("--episodes", type=_positive_int, default=3, help="episodes per mode (default: 3)")
+    verify.add_argument("--seed", type=_seed, default=0, help="seed of the episode seed list (default: 0)")
+    verify.add_argument("--shield", choices=["heuristic", "optimisation", "none"], default="optimisation",
+                        help="shield to run (default: optimisation)")
+    verify.add_argument("--horizon", type=_positive_int, default=7, help="prediction horizon T_n (default: 7)")
+    verify.add_argument("--policy", default="random", metavar="idle|random|faster|PATH",
+                        help="built-in policy or a checkpoint file (default: random)")
+    verify.add_argument("--out", type=Path, default=Path("results/verify"),
+                        help="folder for certificates.jsonl and summary.json (default: results/verify)")
+    verify.add_argument("--tolerance", type=float, default=0.5,
+                        help="a certificate is violated when the re-check falls this far short [m] (default: 0.5)")
+    verify.add_argument("--no-recheck", action="store_true",
+                        help="skip the simulator re-check (faster; no violations are counted)")
+    verify.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+
     sub.add_parser("settings", help="list the environment's config keys with defaults and units",
                    description="List every config key of the merging environment, its default and meaning.")
     return parser
@@ -62,6 +85,27 @@ def _settings(args) -> int:
     for key, setting in SETTINGS.items():
         print(f"{key:<{width}}  {setting.default!r}\n{'':<{width}}  {setting.help}")
     return 0
+
+
+def _verify(args) -> int:
+    import json
+    import math
+
+    from shieldopt.verify import VerifyConfig, format_table, run
+
+    if not math.isfinite(args.tolerance) or args.tolerance < 0:
+        raise ValueError(f"--tolerance must be a non-negative number, got {args.tolerance}")
+    modes = tuple(sorted(MODES, key=["easy", "medium", "hard"].index)) if args.mode == "all" else (args.mode,)
+    cfg = VerifyConfig(modes=modes, episodes=args.episodes, seed=args.seed, shield=args.shield,
+                       horizon=args.horizon, policy=args.policy, out=args.out, recheck=not args.no_recheck,
+                       tolerance=args.tolerance)
+    summary = run(cfg)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_table(summary))
+        print(f"wrote {args.out / 'certificates.jsonl'} and {args.out / 'summary.json'}")
+    return 1 if summary["violations"] else 0
 
 
 def _demo(args) -> int:
@@ -80,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return {"demo": _demo, "settings": _settings}[args.command](args)
+        return {"demo": _demo, "settings": _settings, "verify": _verify}[args.command](args)
     except (ValueError, OSError) as exc:
         print(f"shieldopt {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -227,12 +227,12 @@ def _slot_candidate(slot, external_state, neighbours, nb, obstacle, me):
     ext_x, ext_v = external_state
     obs_x, obs_y, obs_present = obstacle
     x = sum(w[j] * neighbours[j][0] for j in range(n)) + w[n] * obs_x + external * ext_x
-    # An unmodelled leader stays on the lane where it was found (its y is taken as mine).
-    y = sum(w[j] * neighbours[j][1] for j in range(n)) + w[n] * obs_y + external * me[1]
+    y = sum(w[j] * neighbours[j][1] for j in range(n)) + w[n] * obs_y
     heading = sum(w[j] * neighbours[j][2] for j in range(n))
     speed = sum(w[j] * neighbours[j][3] for j in range(n)) + external * ext_v
     present = sum(w[j] * nb[j]["present"] for j in range(n)) + w[n] * obs_present + external
-    return x, y, present, speed * ca.cos(heading - me[2])
+    # An unmodelled leader stays on the lane where it was found: it is always on the searched route.
+    return x, y, present, speed * ca.cos(heading - me[2]), external
 
 
 def _external_step(slot, state, t, g: Geometry, dt: float):
@@ -252,8 +252,8 @@ def _leader(g, me, candidates, route):
     lo, hi = _search_window(g, x, route)
     reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
     best_d, best_v, found = ca.SX(1e9), ca.SX(0.0), ca.SX(0.0)
-    for cx, cy, present, along in candidates:
-        on_route = ca.fabs(cy - _route_centre_y(g, cx, route)) <= reach
+    for cx, cy, present, along, pinned in candidates:
+        on_route = ca.logic_or(ca.fabs(cy - _route_centre_y(g, cx, route)) <= reach, pinned > 0.5)
         valid = ca.logic_and(ca.logic_and(present > 0.5, on_route),
                              ca.logic_and(cx >= x, ca.logic_and(cx >= lo, cx < hi)))
         d = cx - x
@@ -311,7 +311,7 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
             me, q = states[1 + i], nb[i]
             target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
             ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
-            ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along)
+            ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along, ca.SX(0.0))
             slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
                           for slot, ext in zip(slots[i], externals[i])]
             v0 = ca.fmin(q["target_speed"], g.speed_limit)

@@ -1,0 +1,198 @@
+"""`shieldopt verify`: run a policy under a shield and check every margin certificate.
+
+Each decision's certificate is re-checked against an independent roll-out of
+highway-env's own vehicle models from a copy of the state (`shieldopt.recheck`).
+Writes `certificates.jsonl` (one object per decision) and `summary.json`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shieldopt import make_env
+from shieldopt.collisions import classify_collision
+from shieldopt.drivers import POLICIES
+from shieldopt.io import atomic_write_json
+from shieldopt.provenance import provenance
+from shieldopt.recheck import DEFAULT_TOLERANCE, recheck
+from shieldopt.scenario import MODES
+from shieldopt.shield import Shield
+from shieldopt.stats import wilson_interval
+from shieldopt.wrapper import ShieldWrapper
+
+SHIELDS = ("heuristic", "optimisation", "none")
+BUILTIN_POLICIES = ("idle", "random", "faster")
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    modes: tuple[str, ...] = tuple(MODES)
+    episodes: int = 3  # per mode
+    seed: int = 0
+    shield: str = "optimisation"
+    horizon: int = 7
+    policy: str = "random"
+    out: Path = Path("results/verify")
+    recheck: bool = True
+    tolerance: float = DEFAULT_TOLERANCE  # [m]
+
+    def __post_init__(self) -> None:
+        bad_modes = [m for m in self.modes if m not in MODES]
+        if bad_modes:
+            raise ValueError(f"unknown mode(s) {bad_modes}; expected easy, medium, hard or all")
+        if self.episodes <= 0:
+            raise ValueError(f"--episodes must be positive, got {self.episodes}")
+        if self.horizon <= 0:
+            raise ValueError(f"--horizon must be positive, got {self.horizon}")
+        if self.shield not in SHIELDS:
+            raise ValueError(f"unknown shield {self.shield!r}; expected one of {list(SHIELDS)}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be non-negative, got {self.seed}")
+
+
+def load_policy(spec: str):
+    """A built-in policy by name, or a trained agent's checkpoint by path."""
+    if spec in POLICIES:
+        return POLICIES[spec]
+    path = Path(spec)
+    if not path.exists():
+        raise ValueError(f"unknown policy {spec!r}: not one of {list(BUILTIN_POLICIES)} and no such file")
+    try:
+        from agents.checkpoint import load_policy as load_checkpoint  # noqa: PLC0415
+    except ImportError:
+        raise ValueError(f"cannot load policy checkpoint {spec}: the agents package is not available") from None
+    return load_checkpoint(path)
+
+
+def episode_seeds(seed: int, mode: str, episodes: int) -> list[int]:
+    """The fixed, recorded list of reset seeds for one mode."""
+    offset = sorted(MODES).index(mode) * 100_000
+    return [seed * 1_000_000 + offset + i for i in range(episodes)]
+
+
+class _Recorder:
+    """Collects per-decision certificates (re-checked) and per-episode outcomes."""
+
+    def __init__(self, cfg: VerifyConfig, sink) -> None:
+        self.cfg, self.sink = cfg, sink
+        self.mode = self.episode = self.seed = None
+        self.lateral_margin = 0.0
+        self.decisions: list[dict] = []
+
+    def on_decision(self, env, decision) -> None:
+        cert = decision.certificate.to_dict()
+        if self.cfg.recheck:
+            r = recheck(env, cert, self.lateral_margin, self.cfg.tolerance)
+            cert["recheck"] = {"min_gap": r.min_gap if np.isfinite(r.min_gap) else None, "step": r.step,
+                               "violated": r.violated}
+        row = {"mode": self.mode, "episode": self.episode, "seed": self.seed, **cert}
+        self.sink.write(json.dumps(row) + "\n")
+        self.decisions.append(row)
+
+
+def run(cfg: VerifyConfig, progress: bool = True) -> dict:
+    policy = load_policy(cfg.policy)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    fd, tmp_path = tempfile.mkstemp(dir=cfg.out, prefix=".certificates.", suffix=".tmp")
+    modes = {}
+    total = len(cfg.modes) * cfg.episodes
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="verify", unit="episode", disable=None if progress else True)
+        with os.fdopen(fd, "w") as sink:
+            rec = _Recorder(cfg, sink)
+            for mode in cfg.modes:
+                modes[mode] = _run_mode(cfg, mode, policy, rec, bar)
+        bar.close()
+        os.replace(tmp_path, cfg.out / "certificates.jsonl")
+    except BaseException:
+        if os.path.exists(tmp_path):
+            os.unlink(tmp_path)
+        raise
+    summary = {
+        "shield": cfg.shield, "horizon": cfg.horizon, "policy": cfg.policy, "seed": cfg.seed,
+        "tolerance": cfg.tolerance, "rechecked": cfg.recheck, "modes": modes,
+        "violations": int(sum(m["violations"] for m in modes.values())),
+        "provenance": provenance(),
+    }
+    atomic_write_json(cfg.out / "summary.json", summary)
+    return summary
+
+
+def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict:
+    env = make_env(mode)
+    if cfg.shield != "none":
+        shield = Shield(cfg.shield, cfg.horizon)
+        rec.lateral_margin = shield.settings.lateral_margin
+        env = ShieldWrapper(env, shield, on_decision=rec.on_decision)
+    seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
+    rec.mode, rec.decisions = mode, []
+    speeds, lengths, crashes, successes, hdv = [], [], 0, 0, 0
+    types: dict[str, int] = {}
+    for episode, seed in enumerate(seeds):
+        rec.episode, rec.seed = episode, seed
+        rng = np.random.default_rng(seed)
+        env.reset(seed=seed)
+        done, steps, info = False, 0, {}
+        while not done:
+            _, _, terminated, truncated, info = env.step(policy(env, rng))
+            speeds.append(info["speed"])
+            steps += 1
+            done = terminated or truncated
+        lengths.append(steps)
+        crashes += int(info["crashed"])
+        successes += int(info["success"])
+        hdv += info["hdv_collisions"]
+        kind = classify_collision(env)
+        if kind:
+            types[kind] = types.get(kind, 0) + 1
+        bar.update(1)
+    env.close()
+    d = rec.decisions
+    certified = [r for r in d if r["certified"]]
+    solve = [r["solve_ms"] for r in d]
+    margins = [r["margin"] for r in certified if r["margin"] is not None]
+    n = cfg.episodes
+    lo, hi = wilson_interval(crashes, n)
+    return {
+        "episodes": n, "episode_seeds": seeds,
+        "collisions": crashes, "collision_rate": crashes / n, "collision_ci95": [lo, hi],
+        "collision_types": types,
+        "avg_speed": float(np.mean(speeds)) if speeds else None,
+        "success_rate": successes / n, "mean_length": float(np.mean(lengths)),
+        "hdv_collisions": hdv,
+        "decisions": len(d), "interventions": sum(r["intervened"] for r in d),
+        "certified": len(certified),
+        "violations": sum(1 for r in d if r.get("recheck", {}).get("violated")),
+        "min_margin": min(margins) if margins else None,
+        "solve_ms_p50": float(np.percentile(solve, 50)) if solve else None,
+        "solve_ms_p99": float(np.percentile(solve, 99)) if solve else None,
+    }
+
+
+def format_table(summary: dict) -> str:
+    head = (f"shield={summary['shield']} horizon={summary['horizon']} policy={summary['policy']} "
+            f"seed={summary['seed']} tolerance={summary['tolerance']} m")
+    cols = ["mode", "episodes", "collisions (rate, 95% CI)", "avg speed", "decisions", "interventions",
+            "certified", "min margin", "violations", "solve p50/p99 ms"]
+    rows = []
+    for mode, m in summary["modes"].items():
+        lo, hi = m["collision_ci95"]
+        rows.append([
+            mode, str(m["episodes"]), f"{m['collisions']} ({m['collision_rate']:.2f}, {lo:.2f}-{hi:.2f})",
+            f"{m['avg_speed']:.2f}" if m["avg_speed"] is not None else "-", str(m["decisions"]),
+            str(m["interventions"]), str(m["certified"]),
+            f"{m['min_margin']:.2f}" if m["min_margin"] is not None else "-", str(m["violations"]),
+            f"{m['solve_ms_p50']:.2f}/{m['solve_ms_p99']:.2f}" if m["solve_ms_p50"] is not None else "-",
+        ])
+    widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
+    line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
+    return "\n".join([head, line(cols), line(["-" * w for w in widths]), *map(line, rows),
+                      f"certificate violations: {summary['violations']}"])
