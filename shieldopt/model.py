@@ -347,8 +347,8 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
     dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
     return ca.Function(
         "rollout", [z0, p_sym, u_sym],
-        [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
-         ca.vertcat(*terminal), ca.vertcat(*dy_target)],
+        [ca.densify(o) for o in (ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
+                                 ca.vertcat(*terminal), ca.vertcat(*dy_target))],
         ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"], {"cse": True})
 
 
@@ -383,9 +383,9 @@ def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
         xs.append(state[0])
         accs.append(acc)
     x_e, a_e = ca.vertcat(*xs), ca.vertcat(*accs)
-    return ca.Function("sensitivity", [z, p, u],
-                       [x_e, a_e, state[3], ca.jacobian(x_e, u), ca.jacobian(a_e, u), ca.jacobian(state[3], u)],
-                       {"cse": True})
+    outs = [x_e, a_e, state[3], ca.jacobian(x_e, u), ca.jacobian(a_e, u), ca.jacobian(state[3], u)]
+    # Dense outputs: BufferedFunction reads raw memory, which for a sparse output holds only its nonzeros.
+    return ca.Function("sensitivity", [z, p, u], [ca.densify(o) for o in outs], {"cse": True})
 
 
 @dataclass(frozen=True)
@@ -410,6 +410,8 @@ class BufferedFunction:
     """
 
     def __init__(self, fn: ca.Function) -> None:
+        if not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
+            raise ValueError(f"{fn.name()}: BufferedFunction needs dense outputs")
         self.fn = fn
         self._buf, self._trigger = fn.buffer()
         self._in = [np.zeros(fn.size_in(i), order="F") for i in range(fn.n_in())]

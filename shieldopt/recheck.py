@@ -33,16 +33,19 @@ def copy_road(road):
     return copy.deepcopy(road, memo={id(road.network): road.network})
 
 
-def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None) -> np.ndarray:
-    """Per simulation step, the smallest gap to an overlapping object, under highway-env's models."""
+def simulate_plan(env, action: int, correction=None, horizon: int = 1, braking=None):
+    """Yield (step, road, ego) after each simulation step of a plan, run by highway-env's models.
+
+    The plan: `action` at the first policy step, then IDLE with every target held,
+    the ego's acceleration corrected by `correction[k]` at policy step k (and
+    braking at `braking` during the first policy step, if given).
+    """
     base = env.unwrapped
     road = copy_road(base.road)
     ego = road.vehicles[base.road.vehicles.index(base.vehicle)]
     c = base.config
     per = c["simulation_frequency"] // c["policy_frequency"]
     dt = 1.0 / c["simulation_frequency"]
-    others = [v for v in road.vehicles if v is not ego] + list(road.objects)
-    gaps = []
     for k in range(horizon):
         ego.set_override(float(correction[k]) if correction is not None else 0.0, braking if k == 0 else None)
         for s in range(per):
@@ -52,8 +55,15 @@ def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: fl
                 v.act()
             for v in road.vehicles:
                 v.step(dt)
-            gaps.append(_min_gap(ego, others, lateral_margin))
-    ego.clear_override()
+            yield k * per + s + 1, road, ego
+
+
+def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None) -> np.ndarray:
+    """Per simulation step, the smallest gap to an overlapping object, under highway-env's models."""
+    gaps = []
+    for _, road, ego in simulate_plan(env, action, correction, horizon, braking):
+        others = [v for v in road.vehicles if v is not ego] + list(road.objects)
+        gaps.append(_min_gap(ego, others, lateral_margin))
     return np.array(gaps)
 
 

@@ -1,0 +1,94 @@
+"""The CasADi predictor against highway-env's own models (SPEC §2)."""
+
+import numpy as np
+import pytest
+
+import shieldopt
+from shieldopt.fidelity import collect, table
+from shieldopt.model import Geometry
+from shieldopt.predictor import Predictor, StateError
+from shieldopt.snapshot import RoadArrays
+from shieldopt.traffic import MergeHDV
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return collect(states_per_mode=8, horizon=9, seed=3)
+
+
+def test_ego_prediction_matches_the_simulator(samples):
+    rows = {r["step"]: r for r in table(samples)}
+    # Target: at most 0.1 m at T_n = 7 when no neighbour changes lane. The ego model is exact.
+    assert rows[7]["ego_no_lane_change_p100"] <= 0.1
+    assert max(s.ego_error for s in samples) <= 1e-6
+
+
+def test_neighbour_prediction_is_close_without_lane_changes(samples):
+    rows = {r["step"]: r for r in table(samples)}
+    assert rows[7]["samples_no_lane_change"] > 20
+    assert rows[7]["neighbour_no_lane_change_p50"] <= 0.01
+    assert rows[7]["neighbour_no_lane_change_p95"] <= 0.5
+    assert rows[1]["neighbour_all_p50"] <= 1e-3
+
+
+@pytest.mark.parametrize("horizon", [3, 7, 9])
+def test_horizons_build_and_predict(horizon):
+    env = shieldopt.make_env("medium", seed=1)
+    env.reset()
+    pred = Predictor(horizon)
+    snap = pred.snapshot(env)
+    out = pred.predict(snap, [0, 1, 2, 3, 4], jacobians=True)
+    assert len(out) == 5
+    for p in out:
+        assert p.gaps.shape == (6, 3 * horizon) and p.jac_gaps.shape == (6, 3 * horizon, horizon)
+        assert np.all(np.isfinite(p.traj)) and np.all(np.isfinite(p.jac_gaps))
+
+
+def test_gap_jacobian_matches_finite_differences():
+    env = shieldopt.make_env("hard", seed=4)
+    env.reset()
+    pred = Predictor(7)
+    snap = pred.snapshot(env)
+    u = np.full((7, 1), -0.5)
+    (p,) = pred.predict(snap, [1], u, jacobians=True)
+    h = 1e-4
+    for k in (0, 3, 6):
+        du = u.copy()
+        du[k] += h
+        (q,) = pred.predict(snap, [1], du)
+        fd_ego_x = (q.traj[0, 0, 1:] - p.traj[0, 0, 1:]) / h
+        # The obstacle is static, so its gap Jacobian is exactly -sign(dx) * d x_ego / du.
+        assert np.allclose(-np.sign(p.terminal[-1]) * fd_ego_x, p.jac_gaps[-1, :, k], atol=1e-4)
+
+
+def test_neighbour_search_and_mobil_match_highway_env():
+    env = shieldopt.make_env("hard", seed=8)
+    env.reset()
+    rng = np.random.default_rng(8)
+    checked = 0
+    for _ in range(40):
+        base = env.unwrapped
+        arrays = RoadArrays.of(base.road, Geometry.from_network(base.road.network))
+        for i, v in enumerate(base.road.vehicles):
+            lanes = [v.lane_index] + base.road.network.side_lanes(v.lane_index)
+            for lane in lanes:
+                front, rear = base.road.neighbour_vehicles(v, lane)
+                f, r = arrays.neighbours(i, Geometry.route_of(lane))
+                assert (arrays.objects[f] if f is not None else None) is front
+                assert (arrays.objects[r] if r is not None else None) is rear
+                if isinstance(v, MergeHDV) and lane != v.lane_index:
+                    assert arrays.mobil(i, Geometry.route_of(v.lane_index), Geometry.route_of(lane), v) == v.mobil(lane)
+                checked += 1
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        if terminated or truncated:
+            env.reset()
+    assert checked > 500
+
+
+def test_nan_in_the_state_is_a_clear_error():
+    env = shieldopt.make_env("easy", seed=0)
+    env.reset()
+    env.unwrapped.road.vehicles[1].speed = float("nan")
+    pred = Predictor(7)
+    with pytest.raises(StateError, match="NaN"):
+        pred.snapshot(env)
