@@ -4,6 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 EPISODES="${EPISODES:-100}"
-.venv/bin/shieldopt verify --mode all --episodes "$EPISODES" --policy random --shield optimisation \
+"${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode all --episodes "$EPISODES" --policy random --shield optimisation \
   --horizon 7 --seed 1 --out results/shield/recheck_random --json > /dev/null || true
 echo done

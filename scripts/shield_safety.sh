@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 EPISODES="${EPISODES:-100}"
 for policy in random faster; do
   for shield in none heuristic optimisation; do
-    .venv/bin/shieldopt verify --mode all --episodes "$EPISODES" --policy "$policy" --shield "$shield" \
+    "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode all --episodes "$EPISODES" --policy "$policy" --shield "$shield" \
       --horizon 7 --seed 0 --no-recheck --out "results/shield/safety/${policy}_${shield}" --json > /dev/null
     echo "done ${policy} ${shield}"
   done

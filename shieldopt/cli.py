@@ -68,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--out", type=Path, default=Path("results/verify"),
                         help="folder for certificates.jsonl and summary.json (default: results/verify)")
     verify.add_argument("--tolerance", type=float, default=0.5,
-                        help="a certificate is violated when the re-check falls this far short [m] (default: 0.5)")
+                        help="a certificate is violated when the re-check falls short of it by more than this [m], "
+                             "or 5%% of the margin if larger (default: 0.5)")
     verify.add_argument("--no-recheck", action="store_true",
                         help="skip the simulator re-check (faster; no violations are counted)")
     verify.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")

@@ -449,6 +449,7 @@ class Prediction:
     jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
     jac_a: np.ndarray | None = None  # (M, T_n)
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u
+    cut_in: "Prediction | None" = None  # the same candidate with every possible cut-in made
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:

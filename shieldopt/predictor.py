@@ -16,7 +16,7 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction,
                              attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
-from shieldopt.snapshot import RoadArrays, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, possible_cut_in, predicted_target_lane
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
@@ -36,9 +36,11 @@ class Snapshot:
     obstacle: object | None
     ego_targets: dict[int, tuple[float, int, tuple]]  # action -> (target speed, route, target lane)
     digest: str  # hash of the inputs, for certificates
+    cut_in_params: np.ndarray | None = None  # the same, with every possible cut-in made (None if none)
+    cut_ins: list = None  # indices of the neighbours that might cut in
 
-    def candidate_params(self, action: int) -> np.ndarray:
-        p = self.params.copy()
+    def candidate_params(self, action: int, cut_in: bool = False) -> np.ndarray:
+        p = (self.cut_in_params if cut_in else self.params).copy()
         p[0], p[1] = self.ego_targets[action][:2]
         return p
 
@@ -68,11 +70,13 @@ def ego_target(ego, action: int, network) -> tuple[float, tuple]:
 class Predictor:
     """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
 
-    def __init__(self, horizon: int = 7, n_neighbours: int = 5) -> None:
+    def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0) -> None:
+        """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins."""
         if horizon < 1 or n_neighbours < 0:
             raise ValueError(f"horizon must be >= 1 and n_neighbours >= 0, got {horizon}, {n_neighbours}")
         self.horizon = horizon
         self.n_neighbours = n_neighbours
+        self.ego_braking = ego_braking
         self._env_key = None
 
     def _bind(self, env) -> None:
@@ -98,6 +102,8 @@ class Predictor:
         neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()})
         obstacle = road.objects[0] if road.objects else None
         arrays = RoadArrays.of(road, g)
+        if not all(np.all(np.isfinite(a)) for a in (arrays.x, arrays.y, arrays.heading, arrays.speed)):
+            raise StateError("the environment state holds NaN or inf")
         ego_i = arrays.index(ego)
         index_of = {id(o): k for k, o in enumerate(arrays.objects)}
         slot_of = {index_of[id(v)]: j for j, v in enumerate(neighbours) if v is not None}
@@ -108,6 +114,8 @@ class Predictor:
         z0[:4] = (ego.position[0], ego.position[1], ego.heading, ego.speed)
         params = np.zeros(param_size(n))
         n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
+        ego_routes = {t[1] for t in ego_targets.values()} | {Geometry.route_of(ego.lane_index)}
+        cut_ins = []
         for j, v in enumerate(neighbours):
             base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
             if v is None:
@@ -117,29 +125,46 @@ class Predictor:
             i = index_of[id(v)]
             z0[4 * (j + 1):4 * (j + 2)] = (v.position[0], v.position[1], v.heading, v.speed)
             target_lane, switch = predicted_target_lane(v, arrays, i, network, spec.dt, spec.n_steps)
-            origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
-            params[base_p:base_p + n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0,
-                                            float(v.crashed))
-            for r, route in enumerate((origin, target)):
-                front, _ = arrays.neighbours(i, route, exclude=(ego_i,))
-                slot = params[base_p + n_nb + r * n_slot: base_p + n_nb + (r + 1) * n_slot]
-                if front is None:
-                    continue
-                if front in slot_of:
-                    slot[slot_of[front]] = 1.0
-                else:  # an unmodelled leader: IDM behind its own leader, held at constant speed
-                    ahead, _ = arrays.neighbours(front, route)
-                    slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front], arrays.target_speed[front],
-                                    float(ahead is not None), arrays.x[ahead] if ahead is not None else 0.0,
-                                    arrays.speed[ahead] if ahead is not None else 0.0)
+            block = params[base_p:base_p + n_nb + 2 * n_slot]
+            self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
+            cut_in = possible_cut_in(v, arrays, i, network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane,
+                                     self.ego_braking)
+            if cut_in is not None:
+                cut_ins.append((j, base_p, v, i, cut_in))
         if obstacle is not None:
             params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
         else:
             params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
         if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
             raise StateError("the environment state holds NaN or inf")
+        cut_in_params = None
+        if cut_ins:
+            cut_in_params = params.copy()
+            for j, base_p, v, i, (lane, step) in cut_ins:
+                block = cut_in_params[base_p:base_p + n_nb + 2 * n_slot]
+                block[:] = 0.0
+                self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step)
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
-        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest)
+        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, cut_in_params,
+                        [j for j, *_ in cut_ins])
+
+    def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch) -> None:
+        """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego)."""
+        n, n_nb, n_slot = self.n_neighbours, len(NEIGHBOUR_PARAMS), slot_size(self.n_neighbours)
+        origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
+        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed))
+        for r, route in enumerate((origin, target)):
+            front, _ = arrays.neighbours(i, route, exclude=(ego_i,))
+            slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]
+            if front is None:
+                continue
+            if front in slot_of:
+                slot[slot_of[front]] = 1.0
+            else:  # an unmodelled leader: IDM behind its own leader, held at constant speed
+                ahead, _ = arrays.neighbours(front, route)
+                slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front], arrays.target_speed[front],
+                                float(ahead is not None), arrays.x[ahead] if ahead is not None else 0.0,
+                                arrays.speed[ahead] if ahead is not None else 0.0)
 
     def select_neighbours(self, base, target_lanes: set[int]) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.
@@ -166,10 +191,20 @@ class Predictor:
         """
         k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
-        z = np.repeat(snap.z0[:, None], k, axis=1)
         p = np.stack([snap.candidate_params(a) for a in actions], axis=1)
-        preds = split_rollouts(mapped(self.fns, "rollout", k)(z, p, u), k, self.n_neighbours + 1, m)
+        branches = 1
+        if snap.cut_in_params is not None:  # the cut-in branch, in the same call
+            p = np.hstack([p, np.stack([snap.candidate_params(a, cut_in=True) for a in actions], axis=1)])
+            u = np.hstack([u, u])
+            branches = 2
+        z = np.repeat(snap.z0[:, None], k * branches, axis=1)
+        preds = split_rollouts(mapped(self.fns, "rollout", k * branches)(z, p, u), k * branches,
+                               self.n_neighbours + 1, m)
         if jacobians:
-            outs = mapped(self.fns, "sensitivity", k)(z[:4], p[:len(EGO_PARAMS)], u)
-            attach_sensitivities(preds, outs, t)
-        return preds
+            outs = mapped(self.fns, "sensitivity", k)(z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
+            attach_sensitivities(preds[:k], outs, t)
+            if branches == 2:
+                attach_sensitivities(preds[k:], outs, t)
+        for c in range(k, k * branches):
+            preds[c - k].cut_in = preds[c]
+        return preds[:k]

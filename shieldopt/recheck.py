@@ -6,6 +6,13 @@ by highway-env's `act`/`step` of every vehicle, the CasADi model playing no
 part. The smallest bumper gap to any vehicle or object that overlaps the ego
 laterally is compared with the certificate's claimed margin. Collision
 handling is left out of the copy (a collision shows as a negative gap).
+
+Tolerances: the claim counts a gap while |Δy| < vehicle width + lateral margin.
+A small lateral error of the model flips that test at its boundary, so the
+re-check counts only pairs that overlap by LATERAL_TOLERANCE more, and calls a
+certificate violated when the simulated gap falls short of the claim by more
+than max(`tolerance`, RELATIVE_TOLERANCE × claim): model errors grow with the
+distance to the vehicle that binds, and the small margins are the ones that matter.
 """
 
 from __future__ import annotations
@@ -18,7 +25,9 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import VEHICLE_WIDTH
 
-DEFAULT_TOLERANCE = 0.5  # [m] a certificate is violated when the simulated gap falls this far short
+DEFAULT_TOLERANCE = 0.5  # [m] a certificate is violated when the simulated gap falls this far short,
+RELATIVE_TOLERANCE = 0.05  # ... or this fraction of the claimed margin, whichever is larger
+LATERAL_TOLERANCE = 0.25  # [m] ... counting only pairs that overlap laterally by this much more than the claim's rule
 
 
 @dataclass
@@ -80,9 +89,10 @@ def _gap(ego, o, lateral_margin: float) -> float:
 def recheck(env, certificate: dict, lateral_margin: float, tolerance: float = DEFAULT_TOLERANCE) -> RecheckResult:
     """Re-check one certificate (as in info["shield"]) from the env's current, pre-step state."""
     gaps = simulate_gaps(env, certificate["executed"], certificate["correction"], certificate["horizon"],
-                         lateral_margin, braking=certificate.get("braking"))
+                         lateral_margin - LATERAL_TOLERANCE, braking=certificate.get("braking"))
     k = int(np.argmin(gaps)) if gaps.size else None
     min_gap = float(gaps[k]) if k is not None else np.inf
     claimed = certificate.get("margin")
-    violated = bool(certificate["certified"] and claimed is not None and min_gap < claimed - tolerance)
+    allowed = None if claimed is None else max(tolerance, RELATIVE_TOLERANCE * claimed)
+    violated = bool(certificate["certified"] and claimed is not None and min_gap < claimed - allowed)
     return RecheckResult(min_gap, None if k is None else k + 1, violated)

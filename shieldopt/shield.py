@@ -100,6 +100,8 @@ class _Assessment:
     overlap: np.ndarray
     leaders: np.ndarray
     slack: np.ndarray
+    gaps: np.ndarray  # per object and step, the worst over the branches [m]
+    jac_gaps: np.ndarray | None  # their Jacobians with respect to u
 
 
 class Shield:
@@ -110,7 +112,7 @@ class Shield:
             raise ValueError(f"unknown shield kind {kind!r}; expected one of {list(KINDS)}")
         self.kind = kind
         self.settings = ShieldSettings.create(horizon=horizon, **settings)
-        self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours)
+        self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min)
         self._qps: dict[int, MarginQP] | None = None
         self.steps = 0
 
@@ -141,19 +143,35 @@ class Shield:
 
     # ------------------------------------------------------------ assessment
     def assess(self, pred: Prediction) -> _Assessment:
-        """Minimum gap, its binding pair, the first violation and the terminal condition of a roll-out."""
+        """Minimum gap, its binding pair, the first violation and the terminal condition of a roll-out.
+
+        With a cut-in branch, the worst of both branches counts, gap by gap.
+        """
         s = self.settings
-        overlap = np.abs(pred.dy) < VEHICLE_WIDTH + s.lateral_margin
-        masked = np.where(overlap, pred.gaps, np.inf)
+        width = VEHICLE_WIDTH + s.lateral_margin
+        overlap = np.abs(pred.dy) < width
+        gaps, jac = pred.gaps, pred.jac_gaps
+        slack, leaders = self.terminal_slack(pred, overlap)
+        if pred.cut_in is not None:
+            b = pred.cut_in
+            b_overlap = np.abs(b.dy) < width
+            use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
+            gaps = np.where(use_b, b.gaps, gaps)
+            if jac is not None:
+                jac = np.where(use_b[..., None], b.jac_gaps, jac)
+            b_slack, b_leaders = self.terminal_slack(b, b_overlap)
+            slack = np.where(leaders & b_leaders, np.minimum(slack, b_slack), np.where(b_leaders, b_slack, slack))
+            leaders = leaders | b_leaders
+            overlap = overlap | b_overlap
+        masked = np.where(overlap, gaps, np.inf)
         flat = int(np.argmin(masked))
         j, m = divmod(flat, masked.shape[1])
         margin = float(min(masked[j, m], s.t_cap))
         binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
-        violations = np.flatnonzero((overlap & (pred.gaps < s.d_min)).any(axis=0))
+        violations = np.flatnonzero((overlap & (gaps < s.d_min)).any(axis=0))
         first = int(violations[0]) + 1 if violations.size else None
-        slack, leaders = self.terminal_slack(pred, overlap)
         terminal_ok = bool(np.all(slack[leaders] >= -1e-6))
-        return _Assessment(margin, binding, first, terminal_ok, overlap, leaders, slack)
+        return _Assessment(margin, binding, first, terminal_ok, overlap, leaders, slack, gaps, jac)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
         """RSS-style slack gap_T − (v_e²/2b_e − v_j²/2b_j) per object, and which objects are leaders.
@@ -243,12 +261,12 @@ class Shield:
             for c in live:
                 p, a = preds[c], current[c]
                 # Terminal slack gap_T − v_e²/(2 b_e) + v_j²/(2 b_j), leaders held on their paths.
-                jac_slack = p.jac_gaps[:, -1, :] - (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
+                jac_slack = a.jac_gaps[:, -1, :] - (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
                 # The QP sees the gaps at the end of each policy step and the acceleration at its
                 # start; the nonlinear re-check below covers every simulation step.
                 ends, starts = slice(per - 1, None, per), slice(0, None, per)
                 qp = self._qp(actions[c]).solve(
-                    gaps=p.gaps[:, ends], jac_gaps=p.jac_gaps[:, ends], active=a.overlap[:, ends],
+                    gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
                     a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[c][starts], a_hi=a_hi[c][starts],
                     t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, leaders=a.leaders,
                     u_lin=u_lin[:, c])

@@ -105,12 +105,16 @@ class RoadArrays:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
         if i is None or not self.is_vehicle[i]:
             return 0.0
-        v = self.speed[i]
-        v0 = min(max(self.target_speed[i], 0.0), self.geometry.speed_limit)
+        if front is None:
+            return self.idm_of(self.speed[i], self.target_speed[i])
+        v_front = self.speed[front] * math.cos(self.heading[front] - self.heading[i])
+        return self.idm_of(self.speed[i], self.target_speed[i], self.x[front] - self.x[i], v_front)
+
+    def idm_of(self, v: float, target_speed: float, d: float | None = None, v_front: float = 0.0) -> float:
+        """IDM acceleration at speed v behind a leader d metres ahead (centre to centre) at v_front."""
+        v0 = min(max(target_speed, 0.0), self.geometry.speed_limit)
         acc = IDM_COMFORT_ACC_MAX * (1 - (max(v, 0.0) / abs(_not_zero(v0))) ** IDM_DELTA)
-        if front is not None:
-            d = self.x[front] - self.x[i]
-            v_front = self.speed[front] * math.cos(self.heading[front] - self.heading[i])
+        if d is not None:
             ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
             d_star = IDM_DISTANCE_WANTED + v * IDM_TIME_WANTED + v * (v - v_front) / (2 * math.sqrt(ab))
             acc -= IDM_COMFORT_ACC_MAX * (d_star / _not_zero(d)) ** 2
@@ -157,3 +161,41 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         if arrays.mobil(i, own_route, Geometry.route_of(lane_index), vehicle):
             target = lane_index
     return target, (fire if target != vehicle.lane_index else n_steps)
+
+
+def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
+                    ego_routes: set[int], predicted_lane, ego_braking: float = 6.0):
+    """A side lane toward the ego that the neighbour's next MOBIL decision could still choose.
+
+    MOBIL is evaluated on the state when the timer fires, which the model only
+    knows at the start of the horizon. A lane change onto a lane the ego uses or
+    may use is kept as a possibility when MOBIL's safety criterion (the braking
+    it imposes on its new follower) passes now, whatever its incentive says.
+    When that follower is the ego, whose plan decides the gap, the criterion is
+    taken at the firing step after the ego's most yielding plan: braking at
+    `ego_braking` [m/s²] while the neighbour holds its speed.
+    Returns (lane index, step) or None.
+    """
+    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change
+            or vehicle.lane_index != vehicle.target_lane_index or predicted_lane != vehicle.lane_index):
+        return None
+    fire = next((m for m in range(n_steps) if vehicle.timer + m * dt > vehicle.LANE_CHANGE_DELAY), None)
+    if fire is None or abs(vehicle.speed) < 1:
+        return None
+    for lane_index in network.side_lanes(vehicle.lane_index):
+        route = Geometry.route_of(lane_index)
+        if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(vehicle.position):
+            continue
+        _, new_rear = arrays.neighbours(i, route)
+        if new_rear == ego_i:
+            t = fire * dt
+            v_e = arrays.speed[ego_i]
+            t_brake = min(t, v_e / ego_braking)
+            x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
+            braking = arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                    arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i])
+        else:
+            braking = arrays.idm(new_rear, i)
+        if braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            return lane_index, fire
+    return None

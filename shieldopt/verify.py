@@ -20,7 +20,7 @@ from shieldopt.collisions import classify_collision
 from shieldopt.drivers import POLICIES
 from shieldopt.io import atomic_write_json
 from shieldopt.provenance import provenance
-from shieldopt.recheck import DEFAULT_TOLERANCE, recheck
+from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
 from shieldopt.scenario import MODES
 from shieldopt.shield import Shield
 from shieldopt.stats import wilson_interval
@@ -118,7 +118,9 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
         raise
     summary = {
         "shield": cfg.shield, "horizon": cfg.horizon, "policy": cfg.policy, "seed": cfg.seed,
-        "tolerance": cfg.tolerance, "rechecked": cfg.recheck, "modes": modes,
+        "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
+        "lateral_tolerance": LATERAL_TOLERANCE, "rechecked": cfg.recheck,
+        "modes": modes,
         "violations": int(sum(m["violations"] for m in modes.values())),
         "provenance": provenance(),
     }
@@ -179,7 +181,9 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
 
 def format_table(summary: dict) -> str:
     head = (f"shield={summary['shield']} horizon={summary['horizon']} policy={summary['policy']} "
-            f"seed={summary['seed']} tolerance={summary['tolerance']} m")
+            f"seed={summary['seed']} tolerance=max({summary['tolerance']} m, "
+            f"{summary['relative_tolerance']:.0%} of the margin), lateral {summary['lateral_tolerance']} m"
+            f"{'' if summary['rechecked'] else ', NOT re-checked'}")
     cols = ["mode", "episodes", "collisions (rate, 95% CI)", "avg speed", "decisions", "interventions",
             "certified", "min margin", "violations", "solve p50/p99 ms"]
     rows = []

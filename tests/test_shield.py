@@ -1,0 +1,163 @@
+"""The two shields: substitution, minimal intervention, the QP, the fallback, determinism."""
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+
+import shieldopt
+from shieldopt import scenario
+from shieldopt.qp import MarginQP
+from shieldopt.shield import Shield
+from shieldopt.wrapper import ShieldWrapper
+
+from conftest import move_ego, place
+
+IDLE, FASTER = 1, 3
+
+
+def slow_leader_state(env):
+    """Ego at 25 m/s on the lower lane with a leader at 12 m/s 12 m ahead: FASTER collides."""
+    move_ego(env, ("a", "b", 1), 50.0, 25.0)
+    place(env, ("a", "b", 1), 50.0 + 5.0 + 12.0, 12.0, enable_lane_change=False, target_speed=12.0)
+
+
+@pytest.mark.parametrize("kind", ["heuristic", "optimisation"])
+def test_a_safe_action_is_left_unchanged(empty_env, kind):
+    move_ego(empty_env, ("a", "b", 1), 50.0, 25.0)
+    decision = Shield(kind).certify_action(empty_env, IDLE)
+    cert = decision.certificate
+    assert decision.action == IDLE and not cert.intervened and cert.certified
+    assert decision.correction == 0.0 and decision.braking is None
+    assert [c.action for c in cert.candidates] == [IDLE]  # nothing else needed evaluating
+
+
+@pytest.mark.parametrize("kind", ["heuristic", "optimisation"])
+def test_a_predicted_collision_triggers_substitution_with_a_larger_margin(empty_env, kind):
+    slow_leader_state(empty_env)
+    shield = Shield(kind)
+    decision = shield.certify_action(empty_env, FASTER)
+    cert = decision.certificate
+    proposed = next(c for c in cert.candidates if c.action == FASTER)
+    assert proposed.first_violation_step is not None  # FASTER is predicted to collide
+    assert cert.intervened
+    executed = next(c for c in cert.candidates if c.action == decision.action)
+    assert executed.margin > proposed.nominal_margin
+    if kind == "optimisation":
+        assert cert.certified and cert.margin >= 0.0
+        assert decision.correction < 0 or decision.action != FASTER  # brakes, or takes another action
+
+
+def test_fallback_brakes_when_the_solver_fails(empty_env):
+    slow_leader_state(empty_env)
+    # Boxed in: vehicles beside the ego on the upper lane, a stopped car right ahead.
+    for s in (40.0, 50.0, 60.0):
+        place(empty_env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
+    empty_env.unwrapped.road.vehicles[1].speed = 0.0
+    shield = Shield("optimisation", osqp_max_iter=1)
+    decision = shield.certify_action(empty_env, FASTER)
+    cert = decision.certificate
+    assert not cert.certified and cert.margin is None
+    assert decision.braking == shield.settings.a_min
+    assert all(c.status != "solved" for c in cert.candidates if c.status != "not solved")
+    assert "no candidate is certified" in cert.reason
+
+
+def test_nan_in_the_state_gives_the_fallback_not_a_crash(empty_env):
+    place(empty_env, ("a", "b", 1), 120.0, 25.0)
+    empty_env.unwrapped.road.vehicles[1].position[0] = np.nan
+    for kind in ("heuristic", "optimisation"):
+        decision = Shield(kind).certify_action(empty_env, FASTER)
+        assert not decision.certificate.certified and "NaN" in decision.certificate.reason
+
+
+def test_bad_settings_and_actions_are_value_errors():
+    with pytest.raises(ValueError, match="kind"):
+        Shield("magic")
+    with pytest.raises(ValueError, match="d_mni"):
+        Shield("optimisation", d_mni=1.0)
+    with pytest.raises(ValueError, match="horizon"):
+        Shield("optimisation", horizon=0)
+    env = shieldopt.make_env("easy", seed=0)
+    env.reset()
+    with pytest.raises(ValueError, match="action"):
+        Shield().certify_action(env, 7)
+
+
+def _objective(u, t_cap, eps, rows):
+    """max over t of t - eps/2 |u|^2 subject to t <= cap and every active row: brute force."""
+    g, J = rows
+    return min(t_cap, float(np.min(g + J @ u))) - 0.5 * eps * float(u @ u)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_qp_matches_a_brute_force_grid_search(seed):
+    rng = np.random.default_rng(seed)
+    T, J, eps, t_cap = 2, 2, 0.5, 20.0
+    gaps = rng.uniform(2, 15, size=(J, T))
+    jac = rng.uniform(-1.5, 1.5, size=(J, T, T))
+    active = np.ones((J, T), dtype=bool)
+    lo, hi = np.full(T, -4.0), np.full(T, 3.0)
+    qp = MarginQP(T, J, T, eps, dict(verbose=False, polishing=True, eps_abs=1e-7, eps_rel=1e-7, max_iter=20000))
+    res = qp.solve(gaps=gaps, jac_gaps=jac, active=active, a_lin=np.zeros(T), jac_a=np.eye(T), a_lo=lo, a_hi=hi,
+                   t_cap=t_cap, slack=np.zeros(J), jac_slack=np.zeros((J, T)), leaders=np.zeros(J, bool),
+                   u_lin=np.zeros(T))
+    assert res.status == "solved"
+    rows = (gaps.reshape(-1), jac.reshape(-1, T))
+    grid = np.linspace(-4, 3, 141)
+    best = max(_objective(np.array(u), t_cap, eps, rows) for u in itertools.product(grid, grid))
+    got = _objective(res.u, t_cap, eps, rows)
+    assert got == pytest.approx(best, abs=2e-2)
+    assert got >= best - 2e-2 and np.all(res.u >= lo - 1e-4) and np.all(res.u <= hi + 1e-4)
+
+
+def _certificates(seed, kind):
+    env = ShieldWrapper(shieldopt.make_env("hard", seed=seed), Shield(kind))
+    env.reset()
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(25):
+        _, _, terminated, truncated, info = env.step(int(rng.integers(5)))
+        c = dict(info["shield"])
+        c.pop("solve_ms")
+        for cand in c["candidates"]:
+            cand.pop("solve_ms")
+        out.append(c)
+        if terminated or truncated:
+            break
+    return out
+
+
+@pytest.mark.parametrize("kind", ["heuristic", "optimisation"])
+def test_same_seed_gives_identical_certificates(kind):
+    assert _certificates(5, kind) == _certificates(5, kind)
+
+
+def test_wrapper_puts_a_json_certificate_in_info():
+    env = ShieldWrapper(shieldopt.make_env("medium", seed=2), Shield("optimisation"))
+    env.reset()
+    _, _, _, _, info = env.step(FASTER)
+    cert = info["shield"]
+    json.dumps(cert)
+    assert {"proposed", "executed", "intervened", "certified", "margin", "candidates", "solve_ms"} <= set(cert)
+    assert {"action", "margin", "status"} <= set(cert["candidates"][0])
+
+
+@pytest.mark.parametrize("horizon", [3, 9])
+def test_other_horizons_certify(horizon):
+    env = ShieldWrapper(shieldopt.make_env("hard", seed=1), Shield("optimisation", horizon))
+    env.reset()
+    for _ in range(5):
+        _, _, _, _, info = env.step(FASTER)
+        assert info["shield"]["horizon"] == horizon and len(info["shield"]["correction"]) == horizon
+
+
+def test_sb3_trains_through_the_wrapper_unchanged():
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = ShieldWrapper(shieldopt.make_env("easy", seed=0), Shield("heuristic"))
+    model = sb3.PPO("MlpPolicy", env, n_steps=32, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=64)
+    action, _ = model.predict(env.reset()[0], deterministic=True)
+    _, _, _, _, info = env.step(action)
+    assert "shield" in info
