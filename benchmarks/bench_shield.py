@@ -1,0 +1,126 @@
+"""Decision latency of the shields, per kind and horizon, side by side on the same states.
+
+    python benchmarks/bench_shield.py [--states N] [--steps N] [--json] [--out FILE]
+
+States are sampled from hard-mode episodes of the random policy and copied;
+every (shield, horizon) decides on the same copies, in rotating order. Three
+figures per configuration: the latency of a decision as the wrapper makes it
+(the proposed action first, more work only when needed), the latency when all
+5 candidates go through the QP, and, at T_n = 7, the cost of a shielded env
+step against an unshielded one on the same episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import shieldopt
+from shieldopt.io import atomic_write_json
+from shieldopt.provenance import provenance
+from shieldopt.shield import ACTIONS, Shield
+from shieldopt.wrapper import ShieldWrapper
+
+
+def sample_states(n: int, seed: int) -> list[tuple]:
+    env = shieldopt.make_env("hard", seed=seed)
+    rng = np.random.default_rng(seed)
+    env.reset()
+    states = []
+    while len(states) < n:
+        action = int(rng.integers(5))
+        states.append((copy.deepcopy(env.unwrapped), action))
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return states
+
+
+def bench_decisions(states, configs) -> dict:
+    shields = {c: Shield(c[0], c[1]) for c in configs}
+    decide = {c: [] for c in configs}
+    full = {c: [] for c in configs if c[0] == "optimisation"}
+    for i, (env, action) in enumerate(states):
+        order = configs[i % len(configs):] + configs[:i % len(configs)]
+        for c in order:
+            shield = shields[c]
+            t0 = time.perf_counter()
+            shield.certify_action(env, action)
+            decide[c].append((time.perf_counter() - t0) * 1e3)
+            if c in full:
+                snap = shield.predictor.snapshot(env)
+                t0 = time.perf_counter()
+                shield._solve(snap, list(ACTIONS))
+                full[c].append((time.perf_counter() - t0) * 1e3)
+    out = {}
+    for c in configs:
+        key = f"{c[0]}_T{c[1]}"
+        out[key] = {"decision_ms_p50": float(np.median(decide[c])), "decision_ms_p99": float(np.percentile(decide[c], 99))}
+        if c in full:
+            out[key]["all_candidates_qp_ms_p50"] = float(np.median(full[c]))
+            out[key]["all_candidates_qp_ms_p99"] = float(np.percentile(full[c], 99))
+    return out
+
+
+def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int) -> dict:
+    """Median wall time of an env step with and without the shield, same seeds and actions."""
+    times = {"unshielded": [], "shielded": []}
+    for label in ("unshielded", "shielded"):
+        env = shieldopt.make_env("hard", seed=seed)
+        if label == "shielded":
+            env = ShieldWrapper(env, Shield(kind, horizon))
+        rng = np.random.default_rng(seed)
+        env.reset()
+        for _ in range(n_steps):
+            action = int(rng.integers(5))
+            t0 = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            times[label].append((time.perf_counter() - t0) * 1e3)
+            if terminated or truncated:
+                env.reset()
+    p50 = {k: float(np.median(v)) for k, v in times.items()}
+    return {"unshielded_step_ms_p50": p50["unshielded"], "shielded_step_ms_p50": p50["shielded"],
+            "ratio_p50": p50["shielded"] / p50["unshielded"],
+            "ratio_mean": float(np.mean(times["shielded"]) / np.mean(times["unshielded"]))}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", type=int, default=200, help="sampled states")
+    parser.add_argument("--steps", type=int, default=600, help="env steps for the step-cost comparison")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.add_argument("--out", type=Path, help="also write the JSON here")
+    args = parser.parse_args(argv)
+    configs = [(kind, h) for kind in ("heuristic", "optimisation") for h in (3, 7, 9)]
+    for kind, h in configs:  # build the CasADi functions before timing anything
+        Shield(kind, h).certify_action(*sample_states(1, args.seed)[0])
+    states = sample_states(args.states, args.seed)
+    result = {
+        "states": len(states), "neighbours": 5, "candidates": 5,
+        "latency": bench_decisions(states, configs),
+        "step_cost_T7": {kind: bench_step_cost(args.steps, args.seed, kind, 7) for kind in ("heuristic", "optimisation")},
+        "provenance": provenance(),
+    }
+    if args.out:
+        atomic_write_json(args.out, result)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for key, r in result["latency"].items():
+            extra = (f", all 5 candidates through the QP {r['all_candidates_qp_ms_p50']:.2f}/"
+                     f"{r['all_candidates_qp_ms_p99']:.2f} ms" if "all_candidates_qp_ms_p50" in r else "")
+            print(f"{key:>16}: decision p50 {r['decision_ms_p50']:.2f} ms, p99 {r['decision_ms_p99']:.2f} ms{extra}")
+        for kind, r in result["step_cost_T7"].items():
+            print(f"{kind:>16}: shielded/unshielded step at T_n=7: {r['ratio_p50']:.2f}x (p50), {r['ratio_mean']:.2f}x (mean)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
