@@ -22,11 +22,11 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
 
     env = make_env(mode, seed=seed, render_mode="rgb_array", max_steps=max_steps)
     rng = np.random.default_rng(seed)
-    env.reset()
+    obs, _ = env.reset()
     frames = [env.render()]
     info, done, steps = {}, False, 0
     while not done:
-        _, _, terminated, truncated, info = env.step(rule_based(env, rng))
+        obs, _, terminated, truncated, info = env.step(rule_based(env, rng, obs))
         frames.append(env.render())
         steps += 1
         done = terminated or truncated

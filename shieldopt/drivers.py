@@ -14,18 +14,19 @@ from shieldopt import scenario
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 
-Policy = Callable[[object, np.random.Generator], int]
+Policy = Callable[[object, np.random.Generator, np.ndarray], int]
+"""policy(env, rng, obs) -> action; trained agents read obs, the rules below read the env."""
 
 
-def idle(env, rng) -> int:
+def idle(env, rng, obs=None) -> int:
     return IDLE
 
 
-def faster(env, rng) -> int:
+def faster(env, rng, obs=None) -> int:
     return FASTER
 
 
-def random_action(env, rng) -> int:
+def random_action(env, rng, obs=None) -> int:
     return int(rng.integers(len(scenario.ACTIONS)))
 
 
@@ -41,7 +42,7 @@ def _gaps(road, ego, lane_index) -> tuple[float, float]:
     return front_gap, rear_gap
 
 
-def rule_based(env, rng, headway_time: float = 1.2, cruise_speed: float = 25.0) -> int:
+def rule_based(env, rng, obs=None, headway_time: float = 1.2, cruise_speed: float = 25.0) -> int:
     """Merge when the gap on the through lane allows it; otherwise keep a time headway."""
     base = env.unwrapped
     ego, road = base.vehicle, base.road

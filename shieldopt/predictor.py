@@ -79,7 +79,8 @@ class Predictor:
         self.ego_braking = ego_braking
         self._env_key = None
 
-    def _bind(self, env) -> None:
+    def bind(self, env) -> None:
+        """Build (or reuse) the model for this env's road and clock; the first call takes about a second."""
         base = env.unwrapped
         c = base.config
         key = (id(base.road.network), c["simulation_frequency"], c["policy_frequency"])
@@ -91,7 +92,7 @@ class Predictor:
             self._env_key = key
 
     def snapshot(self, env) -> Snapshot:
-        self._bind(env)
+        self.bind(env)
         base = env.unwrapped
         road, ego, network = base.road, base.vehicle, base.road.network
         n, g, spec = self.n_neighbours, self.geometry, self.spec

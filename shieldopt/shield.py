@@ -126,6 +126,7 @@ class Shield:
         `preference`, optional, orders the actions from most to least preferred
         (for example by policy probability); it breaks ties between margins.
         """
+        self.predictor.bind(env)  # builds the model on first use, outside the timed decision
         start = time.perf_counter()
         proposed = _as_action(proposed)
         order = _preference_order(proposed, preference)

@@ -67,7 +67,7 @@ def load_policy(spec: str):
         from agents.checkpoint import load_policy as load_checkpoint  # noqa: PLC0415
     except ImportError:
         raise ValueError(f"cannot load policy checkpoint {spec}: the agents package is not available") from None
-    return load_checkpoint(path)
+    return load_checkpoint(path)  # raises CheckpointError (a ValueError) on a bad file
 
 
 def episode_seeds(seed: int, mode: str, episodes: int) -> list[int]:
@@ -141,10 +141,10 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     for episode, seed in enumerate(seeds):
         rec.episode, rec.seed = episode, seed
         rng = np.random.default_rng(seed)
-        env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed)
         done, steps, info = False, 0, {}
         while not done:
-            _, _, terminated, truncated, info = env.step(policy(env, rng))
+            obs, _, terminated, truncated, info = env.step(policy(env, rng, obs))
             speeds.append(info["speed"])
             steps += 1
             done = terminated or truncated

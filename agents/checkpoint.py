@@ -1,0 +1,58 @@
+"""Checkpoints: atomic writes, clear errors on a missing or corrupt file, and policies for verify."""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from shieldopt.io import atomic_write_bytes
+
+FORMAT = "shieldopt-agent-v1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable or not one of ours."""
+
+
+def save(path: str | os.PathLike, payload: dict) -> None:
+    """Write `payload` with torch.save, atomically: a reader sees the old file or the new one."""
+    buffer = io.BytesIO()
+    torch.save({"format": FORMAT, **payload}, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types on a corrupt file
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a shieldopt agent checkpoint")
+    return payload
+
+
+def load_policy(path: str | os.PathLike):
+    """A policy(env, rng, obs) -> action from a checkpoint: the trained actor's most likely action."""
+    from agents.sacd import SACD, SACDConfig
+
+    payload = load(path)
+    if payload.get("algo") != "sacd":
+        raise CheckpointError(f"{path}: policies of algo {payload.get('algo')!r} are not supported yet")
+    model = SACD(payload["obs_dim"], payload["n_actions"], SACDConfig(**payload["config"]["sacd"]))
+    try:
+        model.load_state_dict(payload["model"])
+    except (RuntimeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: the weights do not fit the network ({type(exc).__name__})") from None
+    model.eval()
+
+    def policy(env, rng, obs) -> int:
+        return model.act(np.asarray(obs, np.float32).reshape(-1), rng, deterministic=True)
+
+    return policy

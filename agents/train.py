@@ -1,0 +1,235 @@
+"""Training entry point.
+
+    python -m agents.train --algo sacd --shield none|heuristic|optimisation --horizon 7
+                           --mode easy|medium|hard --steps N --seed S --out DIR
+                           [--init-from CKPT] [--resume]
+
+Writes DIR/config.json (the resolved config), DIR/metrics.csv (one row per
+training episode and per evaluation), DIR/checkpoint.pt (atomic, every
+--checkpoint-every steps and at the end; --resume continues from it with the
+same step counter) and DIR/model.pt (the final policy). Uses only the public
+API of shieldopt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import shieldopt
+from shieldopt.io import atomic_write_json, atomic_write_text
+from shieldopt.shield import Shield
+from shieldopt.wrapper import ShieldWrapper
+
+from agents import checkpoint
+from agents.sacd import SACD, ReplayBuffer, SACDConfig
+
+ALGOS = ("sacd",)  # PPO, A2C and ACKTR: not yet (see the agents issue)
+SHIELDS = ("none", "heuristic", "optimisation")
+METRIC_FIELDS = ("kind", "step", "episode", "episodes", "return", "length", "avg_speed", "collision_rate",
+                 "success_rate", "interventions")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    algo: str = "sacd"
+    shield: str = "optimisation"  # shield during training and evaluation
+    horizon: int = 7  # T_n of the shield
+    mode: str = "easy"
+    steps: int = 100_000  # env steps
+    seed: int = 0
+    out: str = "runs/sacd"
+    init_from: str | None = None  # checkpoint whose weights start this run (curriculum)
+    eval_every_episodes: int = 50  # the paper's evaluation interval
+    eval_episodes: int = 10  # episodes per evaluation, on fixed seeds
+    checkpoint_every: int = 5000  # env steps
+    sacd: SACDConfig = field(default_factory=SACDConfig)
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo {self.algo!r} is not implemented yet; available: {list(ALGOS)}")
+        if self.shield not in SHIELDS:
+            raise ValueError(f"unknown shield {self.shield!r}; expected one of {list(SHIELDS)}")
+        if self.mode not in shieldopt.MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; expected one of {sorted(shieldopt.MODES)}")
+        for name in ("horizon", "steps", "eval_every_episodes", "eval_episodes", "checkpoint_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be non-negative, got {self.seed}")
+
+
+def make(cfg: TrainConfig):
+    env = shieldopt.make_env(cfg.mode)
+    if cfg.shield != "none":
+        env = ShieldWrapper(env, Shield(cfg.shield, cfg.horizon))
+    return env
+
+
+def evaluate(model: SACD, cfg: TrainConfig, n: int, seed_base: int = 10_000_000) -> dict:
+    """Deterministic policy on fixed seeds: mean return, speed, collision and success rates."""
+    env = make(cfg)
+    rng = np.random.default_rng(0)
+    returns, speeds, crashes, successes, interventions = [], [], 0, 0, 0
+    for i in range(n):
+        obs, _ = env.reset(seed=seed_base + i)
+        done, total = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(model.act(obs.ravel(), rng, deterministic=True))
+            total += reward
+            speeds.append(info["speed"])
+            interventions += int(info.get("shield", {}).get("intervened", False))
+            done = terminated or truncated
+        returns.append(total)
+        crashes += int(info["crashed"])
+        successes += int(info["success"])
+    env.close()
+    return {"episodes": n, "return": float(np.mean(returns)), "avg_speed": float(np.mean(speeds)),
+            "collision_rate": crashes / n, "success_rate": successes / n, "interventions": interventions}
+
+
+def _policy_payload(model: SACD, cfg: TrainConfig, obs_dim: int) -> dict:
+    return {"algo": cfg.algo, "obs_dim": obs_dim, "n_actions": model.n_actions, "config": _jsonable(cfg),
+            "model": model.state_dict()}
+
+
+def _jsonable(cfg: TrainConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def _csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    env = make(cfg)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    model = SACD(obs_dim, env.action_space.n, cfg.sacd)
+    buffer = ReplayBuffer(cfg.sacd.buffer_size, obs_dim)
+    rng = np.random.default_rng(cfg.seed)
+    step = episode = 0
+    rows: list[dict] = []
+    ckpt_path = out / "checkpoint.pt"
+    if resume and ckpt_path.exists():
+        state = checkpoint.load(ckpt_path)
+        model.load_state_dict(state["model"])
+        for name in ("q_opt", "pi_opt", "alpha_opt"):
+            getattr(model, name).load_state_dict(state[name])
+        buffer.load_state_dict(state["buffer"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        step, episode, rows = state["step"], state["episode"], state["rows"]
+    elif cfg.init_from:
+        model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
+    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
+
+    def save_checkpoint() -> None:
+        checkpoint.save(ckpt_path, {
+            **_policy_payload(model, cfg, obs_dim), "q_opt": model.q_opt.state_dict(),
+            "pi_opt": model.pi_opt.state_dict(), "alpha_opt": model.alpha_opt.state_dict(),
+            "buffer": buffer.state_dict(), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+            "step": step, "episode": episode, "rows": rows})
+        atomic_write_text(out / "metrics.csv", _csv(rows))
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.algo} {cfg.shield} {cfg.mode}", unit="step",
+               disable=None if progress else True)
+    obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
+    ep_return, ep_len, ep_speeds, ep_interventions = 0.0, 0, [], 0
+    while step < cfg.steps:
+        if step < cfg.sacd.start_steps:
+            action = int(rng.integers(env.action_space.n))
+        else:
+            action = model.act(obs.ravel(), rng)
+        next_obs, reward, terminated, truncated, info = env.step(action)
+        executed = info["shield"]["executed"] if "shield" in info else action  # Algorithm 1, line 19
+        buffer.add(obs.ravel(), executed, reward, next_obs.ravel(), terminated)
+        obs = next_obs
+        step += 1
+        bar.update(1)
+        ep_return += reward
+        ep_len += 1
+        ep_speeds.append(info["speed"])
+        ep_interventions += int(info.get("shield", {}).get("intervened", False))
+        if step >= cfg.sacd.start_steps and step % cfg.sacd.update_every == 0 and buffer.size >= cfg.sacd.batch_size:
+            model.update(buffer.sample(cfg.sacd.batch_size, rng))
+        if step % cfg.sacd.target_update_every == 0:
+            model.hard_update()
+        if terminated or truncated:
+            episode += 1
+            rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": ep_return,
+                         "length": ep_len, "avg_speed": float(np.mean(ep_speeds)),
+                         "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
+                         "interventions": ep_interventions})
+            if episode % cfg.eval_every_episodes == 0:
+                rows.append({"kind": "eval", "step": step, "episode": episode, "length": "",
+                             **evaluate(model, cfg, cfg.eval_episodes)})
+            obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
+            ep_return, ep_len, ep_speeds, ep_interventions = 0.0, 0, [], 0
+        if step % cfg.checkpoint_every == 0:
+            save_checkpoint()
+    bar.close()
+    final = evaluate(model, cfg, cfg.eval_episodes)
+    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **final})
+    save_checkpoint()
+    checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
+    return {"step": step, "episode": episode, "final_eval": final}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    class Parser(argparse.ArgumentParser):
+        def error(self, message):
+            self.exit(2, f"agents.train: error: {message}\n")
+
+    p = Parser(prog="python -m agents.train", description=__doc__.splitlines()[0])
+    p.add_argument("--algo", default="sacd", help="sacd (ppo, a2c, acktr: not yet)")
+    p.add_argument("--shield", default="optimisation", help="none | heuristic | optimisation")
+    p.add_argument("--horizon", type=int, default=7, help="shield horizon T_n")
+    p.add_argument("--mode", default="easy", help="easy | medium | hard")
+    p.add_argument("--steps", type=int, default=100_000, help="env steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="run folder")
+    p.add_argument("--init-from", help="checkpoint to start from (curriculum)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--eval-every-episodes", type=int, default=50)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=5000)
+    p.add_argument("--start-steps", type=int, default=SACDConfig.start_steps)
+    p.add_argument("--target-entropy-ratio", type=float, default=SACDConfig.target_entropy_ratio)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        sacd = replace(SACDConfig(), start_steps=args.start_steps, target_entropy_ratio=args.target_entropy_ratio)
+        cfg = TrainConfig(algo=args.algo, shield=args.shield, horizon=args.horizon, mode=args.mode,
+                          steps=args.steps, seed=args.seed, out=args.out, init_from=args.init_from,
+                          eval_every_episodes=args.eval_every_episodes, eval_episodes=args.eval_episodes,
+                          checkpoint_every=args.checkpoint_every, sacd=sacd)
+        result = train(cfg, resume=args.resume)
+    except (ValueError, OSError) as exc:
+        print(f"agents.train: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""SAC-Discrete: the losses against the paper's equations, tiny training runs, checkpoints and resume."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from agents import checkpoint  # noqa: E402
+from agents.sacd import SACD, SACDConfig  # noqa: E402
+from agents.train import TrainConfig, main as train_main, train  # noqa: E402
+
+
+def test_losses_match_the_papers_equations():
+    torch.manual_seed(0)
+    cfg = SACDConfig(hidden=8, target_entropy_ratio=0.7, gamma=0.9)
+    model = SACD(3, 4, cfg)
+    with torch.no_grad():
+        model.log_alpha.fill_(math.log(0.3))
+        for p in model.q1_target.parameters():  # targets differ from the online critics
+            p.add_(0.1)
+    g = torch.Generator().manual_seed(1)
+    batch = {"obs": torch.randn(6, 3, generator=g), "next_obs": torch.randn(6, 3, generator=g),
+             "actions": torch.tensor([0, 1, 2, 3, 1, 0]), "rewards": torch.randn(6, generator=g),
+             "terminated": torch.tensor([0.0, 0, 1, 0, 0, 1])}
+    out = model.losses(batch)
+
+    def np_(t):
+        return t.detach().numpy().astype(np.float64)
+
+    alpha = 0.3
+    logits, next_logits = np_(model.actor(batch["obs"])), np_(model.actor(batch["next_obs"]))
+    pi = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    pi_next = np.exp(next_logits) / np.exp(next_logits).sum(-1, keepdims=True)
+    q_next = np.minimum(np_(model.q1_target(batch["next_obs"])), np_(model.q2_target(batch["next_obs"])))
+    v_next = (pi_next * (q_next - alpha * np.log(pi_next))).sum(-1)  # Eq. (1)
+    y = np_(batch["rewards"]) + 0.9 * (1 - np_(batch["terminated"])) * v_next
+    a = batch["actions"].numpy()
+    q1, q2 = np_(model.q1(batch["obs"])), np_(model.q2(batch["obs"]))
+    rows = np.arange(6)
+    q_loss = 0.5 * (np.mean((q1[rows, a] - y) ** 2) + np.mean((q2[rows, a] - y) ** 2))
+    pi_loss = np.mean((pi * (alpha * np.log(pi) - np.minimum(q1, q2))).sum(-1))  # Eq. (3)
+    h_bar = 0.7 * math.log(4)
+    alpha_loss = np.mean((pi * (-alpha * (np.log(pi) + h_bar))).sum(-1))  # Eq. (2)
+    assert out["q"].item() == pytest.approx(q_loss, rel=1e-5)
+    assert out["pi"].item() == pytest.approx(pi_loss, rel=1e-5)
+    assert out["alpha"].item() == pytest.approx(alpha_loss, rel=1e-5)
+    # The temperature's gradient has the sign that moves the entropy towards its target.
+    model.alpha_opt.zero_grad()
+    out["alpha"].backward()
+    entropy = -(pi * np.log(pi)).sum(-1).mean()
+    assert np.sign(float(model.log_alpha.grad)) == np.sign(entropy - h_bar)
+
+
+@pytest.mark.parametrize("shield", ["none", "heuristic", "optimisation"])
+def test_tiny_training_saves_and_loads(tmp_path, shield):
+    cfg = TrainConfig(shield=shield, mode="easy", steps=300, seed=1, out=str(tmp_path),
+                      eval_every_episodes=2, eval_episodes=1, checkpoint_every=100,
+                      sacd=SACDConfig(start_steps=50, batch_size=32, target_update_every=100))
+    result = train(cfg, progress=False)
+    assert result["step"] == 300
+    for name in ("config.json", "metrics.csv", "model.pt", "checkpoint.pt"):
+        assert (tmp_path / name).exists()
+    policy = checkpoint.load_policy(tmp_path / "model.pt")
+    action = policy(None, np.random.default_rng(0), np.zeros((5, 5), np.float32))
+    assert action in range(5)
+    lines = (tmp_path / "metrics.csv").read_text().splitlines()
+    assert lines[0].startswith("kind,step,episode") and any(l.startswith("eval,") for l in lines[1:])
+    if shield != "none":
+        assert json.loads((tmp_path / "config.json").read_text())["shield"] == shield
+
+
+def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
+    args = [sys.executable, "-m", "agents.train", "--shield", "none", "--mode", "easy", "--steps", "600",
+            "--seed", "2", "--out", str(tmp_path), "--checkpoint-every", "100", "--start-steps", "50",
+            "--eval-every-episodes", "1000"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = tmp_path / "checkpoint.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline and not ckpt.exists():
+        time.sleep(0.2)
+    assert ckpt.exists(), "no checkpoint was written"
+    time.sleep(0.5)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    state = checkpoint.load(ckpt)  # never half-written
+    killed_at = state["step"]
+    assert killed_at % 100 == 0 and 0 < killed_at < 600
+    assert train_main(args[3:] + ["--resume"]) == 0
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["resumed_at_step"] == killed_at
+    final = checkpoint.load(ckpt)
+    assert final["step"] == 600
+    steps = [int(l.split(",")[1]) for l in (tmp_path / "metrics.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps)
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--algo", "ppo", "--out", "x"], "not implemented yet"),
+    (["--mode", "extreme", "--out", "x"], "mode"),
+    (["--steps", "0", "--out", "x"], "steps"),
+    (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
+])
+def test_bad_training_arguments_are_one_line_exit_2(tmp_path, argv, fragment):
+    argv = [str(tmp_path / "run") if a == "OUT" else a for a in argv]
+    out = subprocess.run([sys.executable, "-m", "agents.train", *argv], capture_output=True, text=True,
+                         cwd=tmp_path, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert out.returncode == 2 and fragment in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_corrupt_checkpoint_is_a_clear_error(tmp_path):
+    bad = tmp_path / "model.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(checkpoint.CheckpointError, match="cannot read"):
+        checkpoint.load_policy(bad)
