@@ -43,8 +43,16 @@ def load_policy(path: str | os.PathLike):
     from agents.sacd import SACD, SACDConfig
 
     payload = load(path)
+    if payload.get("algo") in ("ppo", "a2c"):
+        from agents.train import sb3_class
+
+        try:
+            model = sb3_class(payload["algo"]).load(io.BytesIO(payload["sb3_zip"]), device="cpu")
+        except Exception as exc:  # SB3 raises many types on bad archives
+            raise CheckpointError(f"{path}: cannot restore the {payload['algo']} model ({type(exc).__name__})") from None
+        return lambda env, rng, obs: int(model.predict(obs, deterministic=True)[0])
     if payload.get("algo") != "sacd":
-        raise CheckpointError(f"{path}: policies of algo {payload.get('algo')!r} are not supported yet")
+        raise CheckpointError(f"{path}: policies of algo {payload.get('algo')!r} are not supported")
     model = SACD(payload["obs_dim"], payload["n_actions"], SACDConfig(**payload["config"]["sacd"]))
     try:
         model.load_state_dict(payload["model"])

@@ -32,7 +32,7 @@ from shieldopt.wrapper import ShieldWrapper
 from agents import checkpoint
 from agents.sacd import SACD, ReplayBuffer, SACDConfig
 
-ALGOS = ("sacd",)  # PPO, A2C and ACKTR: not yet (see the agents issue)
+ALGOS = ("sacd", "ppo", "a2c")  # ACKTR: not yet (see the agents issue)
 SHIELDS = ("none", "heuristic", "optimisation")
 METRIC_FIELDS = ("kind", "step", "episode", "episodes", "return", "length", "avg_speed", "collision_rate",
                  "success_rate", "interventions")
@@ -74,16 +74,15 @@ def make(cfg: TrainConfig):
     return env
 
 
-def evaluate(model: SACD, cfg: TrainConfig, n: int, seed_base: int = 10_000_000) -> dict:
-    """Deterministic policy on fixed seeds: mean return, speed, collision and success rates."""
+def evaluate(act, cfg: TrainConfig, n: int, seed_base: int = 10_000_000) -> dict:
+    """The deterministic policy `act(obs) -> action` on fixed seeds: return, speed, collision and success."""
     env = make(cfg)
-    rng = np.random.default_rng(0)
     returns, speeds, crashes, successes, interventions = [], [], 0, 0, 0
     for i in range(n):
         obs, _ = env.reset(seed=seed_base + i)
         done, total = False, 0.0
         while not done:
-            obs, reward, terminated, truncated, info = env.step(model.act(obs.ravel(), rng, deterministic=True))
+            obs, reward, terminated, truncated, info = env.step(act(obs))
             total += reward
             speeds.append(info["speed"])
             interventions += int(info.get("shield", {}).get("intervened", False))
@@ -114,6 +113,8 @@ def _csv(rows: list[dict]) -> str:
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    if cfg.algo in SB3_ALGOS:
+        return train_sb3(cfg, resume, progress)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -148,6 +149,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
 
     from tqdm import tqdm
 
+    eval_rng = np.random.default_rng(0)
+
+    def greedy(o):
+        return model.act(o.ravel(), eval_rng, deterministic=True)
+
     bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.algo} {cfg.shield} {cfg.mode}", unit="step",
                disable=None if progress else True)
     obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
@@ -179,17 +185,99 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
                          "interventions": ep_interventions})
             if episode % cfg.eval_every_episodes == 0:
                 rows.append({"kind": "eval", "step": step, "episode": episode, "length": "",
-                             **evaluate(model, cfg, cfg.eval_episodes)})
+                             **evaluate(greedy, cfg, cfg.eval_episodes)})
             obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
             ep_return, ep_len, ep_speeds, ep_interventions = 0.0, 0, [], 0
         if step % cfg.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
-    final = evaluate(model, cfg, cfg.eval_episodes)
+    final = evaluate(greedy, cfg, cfg.eval_episodes)
     rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **final})
     save_checkpoint()
     checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
     return {"step": step, "episode": episode, "final_eval": final}
+
+
+SB3_ALGOS = ("ppo", "a2c")
+
+
+def sb3_class(algo: str):
+    import stable_baselines3
+
+    return {"ppo": stable_baselines3.PPO, "a2c": stable_baselines3.A2C}[algo]
+
+
+def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
+    """PPO or A2C from Stable-Baselines3, through the same env and shield wrapper, with the same logs."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = make(cfg)
+    env.reset(seed=cfg.seed * 1_000_000)
+    cls = sb3_class(cfg.algo)
+    ckpt_path = out / "checkpoint.pt"
+    state = {"step": 0, "episode": 0, "rows": []}
+    if resume and ckpt_path.exists():
+        saved = checkpoint.load(ckpt_path)
+        model = cls.load(io.BytesIO(saved["sb3_zip"]), env=env, device="cpu")
+        state = {k: saved[k] for k in state}
+        model.num_timesteps = state["step"]
+    else:
+        kwargs = {"n_steps": min(2048, cfg.steps), "batch_size": min(64, cfg.steps)} if cfg.algo == "ppo" else {}
+        model = cls("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
+        if cfg.init_from:
+            model.set_parameters(io.BytesIO(checkpoint.load(cfg.init_from)["sb3_zip"]), device="cpu")
+    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": state["step"] if resume else None})
+
+    def greedy(o):
+        return int(model.predict(o, deterministic=True)[0])
+
+    def payload() -> dict:
+        buf = io.BytesIO()
+        model.save(buf)
+        return {"algo": cfg.algo, "config": _jsonable(cfg), "sb3_zip": buf.getvalue()}
+
+    def save_checkpoint() -> None:
+        checkpoint.save(ckpt_path, {**payload(), **state})
+        atomic_write_text(out / "metrics.csv", _csv(state["rows"]))
+
+    class Logger(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.ep = {"return": 0.0, "length": 0, "speeds": [], "interventions": 0}
+
+        def _on_step(self) -> bool:
+            info, done, reward = self.locals["infos"][0], self.locals["dones"][0], self.locals["rewards"][0]
+            state["step"] += 1
+            ep = self.ep
+            ep["return"] += float(reward)
+            ep["length"] += 1
+            ep["speeds"].append(info["speed"])
+            ep["interventions"] += int(info.get("shield", {}).get("intervened", False))
+            if done:
+                state["episode"] += 1
+                state["rows"].append({"kind": "train", "step": state["step"], "episode": state["episode"],
+                                      "episodes": 1, "return": ep["return"], "length": ep["length"],
+                                      "avg_speed": float(np.mean(ep["speeds"])),
+                                      "collision_rate": float(info["crashed"]),
+                                      "success_rate": float(info["success"]), "interventions": ep["interventions"]})
+                if state["episode"] % cfg.eval_every_episodes == 0:
+                    state["rows"].append({"kind": "eval", "step": state["step"], "episode": state["episode"],
+                                          "length": "", **evaluate(greedy, cfg, cfg.eval_episodes)})
+                self._on_training_start()
+            if state["step"] % cfg.checkpoint_every == 0:
+                save_checkpoint()
+            return True
+
+    remaining = cfg.steps - state["step"]
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, reset_num_timesteps=False, callback=Logger(),
+                    progress_bar=False)
+    final = evaluate(greedy, cfg, cfg.eval_episodes)
+    state["rows"].append({"kind": "eval", "step": state["step"], "episode": state["episode"], "length": "", **final})
+    save_checkpoint()
+    checkpoint.save(out / "model.pt", payload())
+    return {"step": state["step"], "episode": state["episode"], "final_eval": final}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
             self.exit(2, f"agents.train: error: {message}\n")
 
     p = Parser(prog="python -m agents.train", description=__doc__.splitlines()[0])
-    p.add_argument("--algo", default="sacd", help="sacd (ppo, a2c, acktr: not yet)")
+    p.add_argument("--algo", default="sacd", help="sacd | ppo | a2c (acktr: not yet)")
     p.add_argument("--shield", default="optimisation", help="none | heuristic | optimisation")
     p.add_argument("--horizon", type=int, default=7, help="shield horizon T_n")
     p.add_argument("--mode", default="easy", help="easy | medium | hard")

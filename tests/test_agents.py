@@ -59,9 +59,10 @@ def test_losses_match_the_papers_equations():
     assert np.sign(float(model.log_alpha.grad)) == np.sign(entropy - h_bar)
 
 
+@pytest.mark.parametrize("algo", ["sacd", "ppo", "a2c"])
 @pytest.mark.parametrize("shield", ["none", "heuristic", "optimisation"])
-def test_tiny_training_saves_and_loads(tmp_path, shield):
-    cfg = TrainConfig(shield=shield, mode="easy", steps=300, seed=1, out=str(tmp_path),
+def test_tiny_training_saves_and_loads(tmp_path, algo, shield):
+    cfg = TrainConfig(algo=algo, shield=shield, mode="easy", steps=300, seed=1, out=str(tmp_path),
                       eval_every_episodes=2, eval_episodes=1, checkpoint_every=100,
                       sacd=SACDConfig(start_steps=50, batch_size=32, target_update_every=100))
     result = train(cfg, progress=False)
@@ -103,7 +104,7 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["--algo", "ppo", "--out", "x"], "not implemented yet"),
+    (["--algo", "acktr", "--out", "x"], "not implemented yet"),
     (["--mode", "extreme", "--out", "x"], "mode"),
     (["--steps", "0", "--out", "x"], "steps"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
