@@ -210,6 +210,12 @@ def _bicycle(state, delta, acc, dt):
             v + acc * dt)
 
 
+def _extents(length, width, heading):
+    """Half extents along x and y of a length × width rectangle turned by `heading`."""
+    c, s = ca.fabs(ca.cos(heading)), ca.fabs(ca.sin(heading))
+    return length / 2 * c + width / 2 * s, length / 2 * s + width / 2 * c
+
+
 def _idm(me, v0, leader_d, leader_v_along, has_leader):
     """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any."""
     v = me[3]
@@ -273,9 +279,10 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
     u:  the ego's acceleration correction at each policy step: (T_n,) [m/s²].
 
     traj: (4·(N+1), M+1) states over the M = 3·T_n simulation steps;
-    gaps: (N+1, M) bumper gaps |Δx| − (L_e + L_j)/2 to each neighbour, then to
-    the obstacle, after each simulation step; dy: the same shape, lateral
-    offsets y_j − y_e; a_ego: (M,) ego accelerations applied;
+    gaps: (N+1, M) bumper gaps along x to each neighbour, then to the obstacle,
+    after each simulation step, between the axis-aligned boxes of the turned
+    vehicles (|Δx| − (L_e + L_j)/2 when both drive straight); dy: the same shape,
+    lateral clearances between those boxes; a_ego: (M,) ego accelerations applied;
     terminal: final ego speed and x, then each object's final speed and x_j − x_e;
     dy_target: (N+1,) each object's final lateral offset from the ego's target route.
     """
@@ -331,10 +338,19 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
                      for i in range(n)]
         traj.append(ca.vertcat(*[s for st in states for s in st]))
         ego = states[0]
-        row_gap = [ca.fabs(states[1 + i][0] - ego[0]) - (VEHICLE_LENGTH + nb[i]["length"]) / 2 for i in range(n)]
-        row_gap.append(ca.fabs(obs_x - ego[0]) - (VEHICLE_LENGTH + g.obstacle_length) / 2)
+        # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
+        # corners reach further along x and y than its length and width do.
+        ex_e, ey_e = _extents(VEHICLE_LENGTH, VEHICLE_WIDTH, ego[2])
+        row_gap, row_clear = [], []
+        for i in range(n):
+            o = states[1 + i]
+            ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
+            row_gap.append(ca.fabs(o[0] - ego[0]) - ex_e - ex)
+            row_clear.append(ca.fabs(o[1] - ego[1]) - ey_e - ey)
+        row_gap.append(ca.fabs(obs_x - ego[0]) - ex_e - g.obstacle_length / 2)
+        row_clear.append(ca.fabs(obs_y - ego[1]) - ey_e - g.obstacle_length / 2)
         gaps.append(ca.vertcat(*row_gap))
-        dys.append(ca.vertcat(*[states[1 + i][1] - ego[1] for i in range(n)], obs_y - ego[1]))
+        dys.append(ca.vertcat(*row_clear))
 
     ego = states[0]
     terminal = [ego[3], ego[0]]
@@ -442,7 +458,7 @@ class Prediction:
 
     traj: np.ndarray  # (N+1, 4, M+1): x, y, heading, speed of the ego then each neighbour
     gaps: np.ndarray  # (N+1, M): bumper gaps to each neighbour then the obstacle [m]
-    dy: np.ndarray  # (N+1, M): lateral offsets y_j - y_ego [m]
+    dy: np.ndarray  # (N+1, M): lateral clearance between the ego's box and each object's [m]
     a_ego: np.ndarray  # (M,) ego accelerations [m/s²]
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import VEHICLE_WIDTH
 
 DEFAULT_TOLERANCE = 0.5  # [m] a certificate is violated when the simulated gap falls this far short,
 RELATIVE_TOLERANCE = 0.05  # ... or this fraction of the claimed margin, whichever is larger
@@ -80,10 +79,18 @@ def _min_gap(ego, others, lateral_margin: float) -> float:
     return min((_gap(ego, o, lateral_margin) for o in others), default=np.inf)
 
 
+def _extents(o) -> tuple[float, float]:
+    c, s = abs(np.cos(o.heading)), abs(np.sin(o.heading))
+    return o.LENGTH / 2 * c + o.WIDTH / 2 * s, o.LENGTH / 2 * s + o.WIDTH / 2 * c
+
+
 def _gap(ego, o, lateral_margin: float) -> float:
-    if abs(o.position[1] - ego.position[1]) >= VEHICLE_WIDTH + lateral_margin:
+    """Gap along x between the axis-aligned boxes of the two turned rectangles, if they overlap in y."""
+    ex_e, ey_e = _extents(ego)
+    ex, ey = _extents(o)
+    if abs(o.position[1] - ego.position[1]) - ey_e - ey >= lateral_margin:
         return np.inf
-    return abs(o.position[0] - ego.position[0]) - (ego.LENGTH + o.LENGTH) / 2
+    return abs(o.position[0] - ego.position[0]) - ex_e - ex
 
 
 def recheck(env, certificate: dict, lateral_margin: float, tolerance: float = DEFAULT_TOLERANCE) -> RecheckResult:

@@ -149,13 +149,12 @@ class Shield:
         With a cut-in branch, the worst of both branches counts, gap by gap.
         """
         s = self.settings
-        width = VEHICLE_WIDTH + s.lateral_margin
-        overlap = np.abs(pred.dy) < width
+        overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
         slack, leaders = self.terminal_slack(pred, overlap)
         if pred.cut_in is not None:
             b = pred.cut_in
-            b_overlap = np.abs(b.dy) < width
+            b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
             if jac is not None:

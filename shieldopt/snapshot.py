@@ -134,6 +134,21 @@ class RoadArrays:
         return gain >= vehicle.LANE_CHANGE_MIN_ACC_GAIN
 
 
+def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
+    """Simulation steps of the horizon at which `change_lane_policy` evaluates MOBIL.
+
+    Replays the vehicle's timer as highway-env advances it: checked at act(),
+    reset to 0 when it fires, advanced by dt at step().
+    """
+    timer, firings = vehicle.timer, []
+    for m in range(n_steps):
+        if timer > vehicle.LANE_CHANGE_DELAY:
+            firings.append(m)
+            timer = 0.0
+        timer += dt
+    return firings
+
+
 def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int):
     """The target lane a neighbour holds over the horizon, and the step from which it holds it.
 
@@ -146,9 +161,10 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
-    fire = next((m for m in range(n_steps) if vehicle.timer + m * dt > vehicle.LANE_CHANGE_DELAY), None)
-    if fire is None:
+    firings = mobil_firings(vehicle, dt, n_steps)
+    if not firings:
         return vehicle.lane_index, n_steps
+    fire = firings[0]
     own_route = Geometry.route_of(vehicle.lane_index)
     target = vehicle.lane_index
     stopped_on_merge_lane = (tuple(vehicle.lane_index) == scenario.MERGE_LANE
@@ -179,9 +195,11 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change
             or vehicle.lane_index != vehicle.target_lane_index or predicted_lane != vehicle.lane_index):
         return None
-    fire = next((m for m in range(n_steps) if vehicle.timer + m * dt > vehicle.LANE_CHANGE_DELAY), None)
-    if fire is None or abs(vehicle.speed) < 1:
+    # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
+    firings = [m for m in mobil_firings(vehicle, dt, n_steps) if m > 0]
+    if not firings or abs(vehicle.speed) < 1:
         return None
+    fire = firings[0]
     for lane_index in network.side_lanes(vehicle.lane_index):
         route = Geometry.route_of(lane_index)
         if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(vehicle.position):
