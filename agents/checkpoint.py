@@ -51,9 +51,14 @@ def load_policy(path: str | os.PathLike):
         except Exception as exc:  # SB3 raises many types on bad archives
             raise CheckpointError(f"{path}: cannot restore the {payload['algo']} model ({type(exc).__name__})") from None
         return lambda env, rng, obs: int(model.predict(obs, deterministic=True)[0])
-    if payload.get("algo") != "sacd":
+    if payload.get("algo") == "acktr":
+        from agents.acktr import ACKTR, ACKTRConfig
+
+        model = ACKTR(payload["obs_dim"], payload["n_actions"], ACKTRConfig(**payload["config"]["acktr"]))
+    elif payload.get("algo") == "sacd":
+        model = SACD(payload["obs_dim"], payload["n_actions"], SACDConfig(**payload["config"]["sacd"]))
+    else:
         raise CheckpointError(f"{path}: policies of algo {payload.get('algo')!r} are not supported")
-    model = SACD(payload["obs_dim"], payload["n_actions"], SACDConfig(**payload["config"]["sacd"]))
     try:
         model.load_state_dict(payload["model"])
     except (RuntimeError, KeyError) as exc:

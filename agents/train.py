@@ -30,9 +30,10 @@ from shieldopt.shield import Shield
 from shieldopt.wrapper import ShieldWrapper
 
 from agents import checkpoint
+from agents.acktr import ACKTR, ACKTRConfig
 from agents.sacd import SACD, ReplayBuffer, SACDConfig
 
-ALGOS = ("sacd", "ppo", "a2c")  # ACKTR: not yet (see the agents issue)
+ALGOS = ("sacd", "ppo", "a2c", "acktr")
 SHIELDS = ("none", "heuristic", "optimisation")
 METRIC_FIELDS = ("kind", "step", "episode", "episodes", "return", "length", "avg_speed", "collision_rate",
                  "success_rate", "interventions")
@@ -52,6 +53,7 @@ class TrainConfig:
     eval_episodes: int = 10  # episodes per evaluation, on fixed seeds
     checkpoint_every: int = 5000  # env steps
     sacd: SACDConfig = field(default_factory=SACDConfig)
+    acktr: ACKTRConfig = field(default_factory=ACKTRConfig)
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -115,6 +117,8 @@ def _csv(rows: list[dict]) -> str:
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
     if cfg.algo in SB3_ALGOS:
         return train_sb3(cfg, resume, progress)
+    if cfg.algo == "acktr":
+        return train_acktr(cfg, resume, progress)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
@@ -280,13 +284,113 @@ def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     return {"step": state["step"], "episode": state["episode"], "final_eval": final}
 
 
+class EpisodeLog:
+    """Per-episode training statistics, appended to the metric rows when an episode ends."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = rows
+        self.clear()
+
+    def clear(self) -> None:
+        self.ret, self.length, self.speeds, self.interventions = 0.0, 0, [], 0
+
+    def add(self, reward: float, info: dict) -> None:
+        self.ret += float(reward)
+        self.length += 1
+        self.speeds.append(info["speed"])
+        self.interventions += int(info.get("shield", {}).get("intervened", False))
+
+    def close(self, step: int, episode: int, info: dict) -> None:
+        self.rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": self.ret,
+                          "length": self.length, "avg_speed": float(np.mean(self.speeds)),
+                          "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
+                          "interventions": self.interventions})
+        self.clear()
+
+
+def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    env = make(cfg)
+    obs_dim = int(np.prod(env.observation_space.shape))
+    model = ACKTR(obs_dim, env.action_space.n, cfg.acktr)
+    rng = np.random.default_rng(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    step = episode = 0
+    rows: list[dict] = []
+    ckpt_path = out / "checkpoint.pt"
+    if resume and ckpt_path.exists():
+        state = checkpoint.load(ckpt_path)
+        model.load_state_dict(state["model"])
+        model.kfac.load_state_dict(state["kfac"])
+        rng.bit_generator.state = state["rng"]
+        gen.set_state(state["torch_gen"])
+        step, episode, rows = state["step"], state["episode"], state["rows"]
+    elif cfg.init_from:
+        model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
+    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
+
+    def payload() -> dict:
+        return {"algo": "acktr", "obs_dim": obs_dim, "n_actions": model.n_actions, "config": _jsonable(cfg),
+                "model": model.state_dict()}
+
+    def save_checkpoint() -> None:
+        checkpoint.save(ckpt_path, {**payload(), "kfac": model.kfac.state_dict(), "rng": rng.bit_generator.state,
+                                    "torch_gen": gen.get_state(), "step": step, "episode": episode, "rows": rows})
+        atomic_write_text(out / "metrics.csv", _csv(rows))
+
+    eval_rng = np.random.default_rng(0)
+
+    def greedy(o):
+        return model.act(o.ravel(), eval_rng, deterministic=True)
+
+    log = EpisodeLog(rows)
+    obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
+    while step < cfg.steps:
+        batch = {"obs": [], "actions": [], "rewards": [], "dones": []}
+        for _ in range(min(cfg.acktr.n_steps, cfg.steps - step)):
+            action = model.act(obs.ravel(), rng)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            batch["obs"].append(obs.ravel())
+            batch["actions"].append(info["shield"]["executed"] if "shield" in info else action)
+            batch["rewards"].append(reward)
+            # A truncated episode is cut, not ended: bootstrap from its last state.
+            batch["dones"].append(float(terminated))
+            step += 1
+            log.add(reward, info)
+            obs = next_obs
+            if terminated or truncated:
+                episode += 1
+                log.close(step, episode, info)
+                if episode % cfg.eval_every_episodes == 0:
+                    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "",
+                                 **evaluate(greedy, cfg, cfg.eval_episodes)})
+                obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
+                if truncated:
+                    batch["dones"][-1] = 0.0
+                break
+            if step % cfg.checkpoint_every == 0:
+                save_checkpoint()
+        last_value = 0.0 if batch["dones"][-1] else model.value(obs.ravel())
+        model.update(batch["obs"], batch["actions"], np.array(batch["rewards"], np.float32),
+                     np.array(batch["dones"], np.float32), last_value, gen)
+        if step % cfg.checkpoint_every == 0:
+            save_checkpoint()
+    final = evaluate(greedy, cfg, cfg.eval_episodes)
+    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **final})
+    save_checkpoint()
+    checkpoint.save(out / "model.pt", payload())
+    return {"step": step, "episode": episode, "final_eval": final}
+
+
 def build_parser() -> argparse.ArgumentParser:
     class Parser(argparse.ArgumentParser):
         def error(self, message):
             self.exit(2, f"agents.train: error: {message}\n")
 
     p = Parser(prog="python -m agents.train", description=__doc__.splitlines()[0])
-    p.add_argument("--algo", default="sacd", help="sacd | ppo | a2c (acktr: not yet)")
+    p.add_argument("--algo", default="sacd", help="sacd | ppo | a2c | acktr")
     p.add_argument("--shield", default="optimisation", help="none | heuristic | optimisation")
     p.add_argument("--horizon", type=int, default=7, help="shield horizon T_n")
     p.add_argument("--mode", default="easy", help="easy | medium | hard")

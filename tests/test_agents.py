@@ -59,7 +59,7 @@ def test_losses_match_the_papers_equations():
     assert np.sign(float(model.log_alpha.grad)) == np.sign(entropy - h_bar)
 
 
-@pytest.mark.parametrize("algo", ["sacd", "ppo", "a2c"])
+@pytest.mark.parametrize("algo", ["sacd", "ppo", "a2c", "acktr"])
 @pytest.mark.parametrize("shield", ["none", "heuristic", "optimisation"])
 def test_tiny_training_saves_and_loads(tmp_path, algo, shield):
     cfg = TrainConfig(algo=algo, shield=shield, mode="easy", steps=300, seed=1, out=str(tmp_path),
@@ -104,7 +104,7 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
 
 
 @pytest.mark.parametrize("argv, fragment", [
-    (["--algo", "acktr", "--out", "x"], "not implemented yet"),
+    (["--algo", "trpo", "--out", "x"], "not implemented yet"),
     (["--mode", "extreme", "--out", "x"], "mode"),
     (["--steps", "0", "--out", "x"], "steps"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
@@ -121,3 +121,36 @@ def test_a_corrupt_checkpoint_is_a_clear_error(tmp_path):
     bad.write_bytes(b"garbage")
     with pytest.raises(checkpoint.CheckpointError, match="cannot read"):
         checkpoint.load_policy(bad)
+
+
+def test_kfac_preconditioner_matches_the_exact_fisher_block_inverse():
+    from agents.kfac import KFAC
+
+    torch.manual_seed(3)
+    layer = torch.nn.Linear(3, 2)
+    kfac = KFAC(layer, damping=0.1, stat_decay=0.0)
+    x = torch.randn(1, 3)
+
+    def loss_of(inputs):
+        y = layer(inputs)  # one forward pass: K-FAC pairs each output gradient with its input
+        return (y ** 2).sum() + y[0, 0]
+
+    kfac.accumulate(loss_of(x), layer)
+    A, G = kfac.A[layer].double().numpy(), kfac.G[layer].double().numpy()
+    # One sample: the exact Fisher block of vec([W | b]) is the outer product of its gradient,
+    # and K-FAC's A ⊗ G equals it (column-major vec).
+    layer.zero_grad()
+    loss_of(x).backward()
+    grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], dim=1).double().numpy()
+    g_vec = grad.reshape(-1, order="F")
+    assert np.allclose(np.kron(A, G), np.outer(g_vec, g_vec), atol=1e-6)
+    nat = kfac.precondition(layer, torch.as_tensor(grad, dtype=torch.float32)).double().numpy()
+    exact = np.linalg.solve(np.outer(g_vec, g_vec) + 0.1 * np.eye(len(g_vec)), g_vec)
+    assert np.allclose(nat.reshape(-1, order="F"), exact, atol=1e-4)
+    # Several samples: the preconditioner is the exact inverse of the damped Kronecker block.
+    xs = torch.randn(7, 3)
+    kfac.accumulate((layer(xs) ** 2).mean(), layer)
+    A, G = kfac.A[layer].double().numpy(), kfac.G[layer].double().numpy()
+    nat = kfac.precondition(layer, torch.as_tensor(grad, dtype=torch.float32)).double().numpy()
+    exact = np.linalg.solve(np.kron(A, G) + 0.1 * np.eye(len(g_vec)), g_vec)
+    assert np.allclose(nat.reshape(-1, order="F"), exact, atol=1e-4)
