@@ -17,3 +17,20 @@ def test_bench_env_prints_json():
     assert set(result["env_steps"]) == {"easy", "medium", "hard"}
     assert all(v["steps_per_s"] > 0 for v in result["env_steps"].values())
     assert result["provenance"]["command"].startswith("python ")
+
+
+def test_bench_shield_prints_json():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_shield.py"), "--states", "4",
+                          "--steps", "6", "--json"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    assert set(result["latency"]) == {f"{k}_T{h}" for k in ("heuristic", "optimisation") for h in (3, 7, 9)}
+    assert all(r["decision_ms_p50"] > 0 for r in result["latency"].values())
+    assert result["step_cost_T7"]["optimisation"]["ratio_p50"] > 0
+
+
+def test_bench_training_prints_json():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--steps", "40",
+                          "--repeats", "1", "--json"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    assert set(result["steps_per_s"]) == {"none", "heuristic", "optimisation"}
+    assert result["relative_to_unshielded"]["none"] == 1.0
