@@ -16,7 +16,7 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction,
                              attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
-from shieldopt.snapshot import RoadArrays, possible_cut_in, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, lane_change_conflict, possible_cut_in, predicted_target_lane
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
@@ -117,6 +117,15 @@ class Predictor:
         n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
         ego_routes = {t[1] for t in ego_targets.values()} | {Geometry.route_of(ego.lane_index)}
         cut_ins = []
+        # Predicted targets first: whether a lane change goes on depends on the others' targets.
+        predicted = {id(v): predicted_target_lane(v, arrays, index_of[id(v)], network, spec.dt, spec.n_steps)
+                     for v in neighbours if v is not None}
+        targets = {k: lane for k, (lane, _) in predicted.items()}
+        for v in neighbours:
+            if v is None or tuple(targets[id(v)]) == tuple(v.lane_index):
+                continue
+            if lane_change_conflict(v, targets[id(v)], arrays.objects, targets, within=1.0):
+                predicted[id(v)] = (v.lane_index, 0)  # change_lane_policy aborts it on its next act()
         for j, v in enumerate(neighbours):
             base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
             if v is None:
@@ -125,11 +134,14 @@ class Predictor:
                 continue
             i = index_of[id(v)]
             z0[4 * (j + 1):4 * (j + 2)] = (v.position[0], v.position[1], v.heading, v.speed)
-            target_lane, switch = predicted_target_lane(v, arrays, i, network, spec.dt, spec.n_steps)
+            target_lane, switch = predicted[id(v)]
             block = params[base_p:base_p + n_nb + 2 * n_slot]
             self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
             cut_in = possible_cut_in(v, arrays, i, network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane,
                                      self.ego_braking)
+            if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
+                    and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
+                cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
             if cut_in is not None:
                 cut_ins.append((j, base_p, v, i, cut_in))
         if obstacle is not None:

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from shieldopt import scenario
@@ -147,6 +148,25 @@ def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
             timer = 0.0
         timer += dt
     return firings
+
+
+def lane_change_conflict(vehicle, target, objects, targets: dict, within: float) -> bool:
+    """Whether another vehicle changing into `target` is ahead within `within` × IDM's desired gap.
+
+    With within = 1 this is `IDMVehicle.change_lane_policy`'s rule for aborting a
+    lane change under way; `targets` maps id(vehicle) to its predicted target lane
+    (vehicles not in it keep their current one).
+    """
+    if vehicle.lane_index[:2] != tuple(target)[:2] or tuple(target) == tuple(vehicle.lane_index):
+        return False
+    for v in objects:
+        if v is vehicle or not isinstance(v, ControlledVehicle) or v.lane_index == target:
+            continue
+        if tuple(targets.get(id(v), v.target_lane_index)) == tuple(target):
+            d = vehicle.lane_distance_to(v)
+            if 0 < d < within * vehicle.desired_gap(vehicle, v):
+                return True
+    return False
 
 
 def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int):
