@@ -18,7 +18,7 @@ import numpy as np
 from shieldopt import make_env
 from shieldopt.collisions import classify_collision
 from shieldopt.drivers import POLICIES
-from shieldopt.io import atomic_write_json
+from shieldopt.io import atomic_write_json, publish
 from shieldopt.provenance import provenance
 from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
 from shieldopt.scenario import MODES
@@ -111,7 +111,7 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
             for mode in cfg.modes:
                 modes[mode] = _run_mode(cfg, mode, policy, rec, bar)
         bar.close()
-        os.replace(tmp_path, cfg.out / "certificates.jsonl")
+        publish(tmp_path, cfg.out / "certificates.jsonl")
     except BaseException:
         if os.path.exists(tmp_path):
             os.unlink(tmp_path)
