@@ -9,6 +9,7 @@ writes RESULTS/safety.md and RESULTS/recheck.md.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import sys
 from pathlib import Path
@@ -69,11 +70,39 @@ def recheck_table(root: Path) -> str:
         m = s["modes"][mode]
         lines.append(f"| {mode} | {m['episodes']} | {m['decisions']} | {m['certified']} | {m['violations']} | "
                      f"{m['min_margin']:.2f} | {_rate(m)} | {m['solve_ms_p50']:.2f} / {m['solve_ms_p99']:.2f} |")
-    lines += ["", f"Total certificate violations: {s['violations']}.", "",
+    lines += ["", f"Total certificate violations: {s['violations']}.", ""]
+    lines += _violation_breakdown(root / "recheck_random")
+    lines += ["",
               f"Command: `bash scripts/shield_recheck.sh` (`{s['provenance']['command']}`, git "
               f"{s['provenance']['git']}, {s['provenance']['date']}); decision times measured while other "
               "experiments shared the 2 cores.", ""]
     return "\n".join(lines)
+
+
+def _violation_breakdown(folder: Path) -> list[str]:
+    """How large the refuted claims were, from the certificates (plain or gzipped)."""
+    plain, packed = folder / "certificates.jsonl", folder / "certificates.jsonl.gz"
+    if plain.exists():
+        text = plain.read_text()
+    elif packed.exists():
+        text = gzip.decompress(packed.read_bytes()).decode()
+    else:
+        return []
+    rows = [json.loads(line) for line in text.splitlines()]
+    certified = [r for r in rows if r["certified"]]
+    violated = [r for r in certified if r["recheck"]["violated"]]
+    buckets = [("< 5 m", 0, 5), ("5–10 m", 5, 10), ("10–30 m", 10, 29.9), ("at the 30 m cap", 29.9, 1e9)]
+    lines = ["| claimed margin | certified | violated | share |", "|---|---|---|---|"]
+    for name, lo, hi in buckets:
+        c = sum(lo <= r["margin"] < hi for r in certified)
+        v = sum(lo <= r["margin"] < hi for r in violated)
+        lines.append(f"| {name} | {c} | {v} | {v / c:.2%} |" if c else f"| {name} | 0 | 0 | – |")
+    worst = min((r["recheck"]["min_gap"] for r in violated), default=None)
+    negative = sum(1 for r in certified if r["recheck"]["min_gap"] is not None and r["recheck"]["min_gap"] < 0)
+    lines += ["", f"Smallest simulated gap among the violated certificates: "
+                  f"{'–' if worst is None else f'{worst:.2f} m'}. Certified decisions whose simulated gap was "
+                  f"negative (contact in the re-check): {negative}."]
+    return lines
 
 
 def main(argv=None) -> int:
