@@ -114,6 +114,33 @@ def _csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+class EpisodeLog:
+    """Per-episode training statistics, appended to the metric rows when an episode ends."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        self.rows = rows
+        self.clear()
+
+    def clear(self) -> None:
+        self.ret, self.length, self.speeds, self.interventions = 0.0, 0, [], 0
+
+    def add(self, reward: float, info: dict) -> None:
+        self.ret += float(reward)
+        self.length += 1
+        self.speeds.append(info["speed"])
+        self.interventions += int(info.get("shield", {}).get("intervened", False))
+
+    def close(self, step: int, episode: int, info: dict) -> None:
+        self.rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": self.ret,
+                          "length": self.length, "avg_speed": float(np.mean(self.speeds)),
+                          "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
+                          "interventions": self.interventions})
+        self.clear()
+
+    def evaluation(self, step: int, episode: int, result: dict) -> None:
+        self.rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **result})
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
     if cfg.algo in SB3_ALGOS:
         return train_sb3(cfg, resume, progress)
@@ -160,8 +187,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
 
     bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.algo} {cfg.shield} {cfg.mode}", unit="step",
                disable=None if progress else True)
+    log = EpisodeLog(rows)
     obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-    ep_return, ep_len, ep_speeds, ep_interventions = 0.0, 0, [], 0
     while step < cfg.steps:
         if step < cfg.sacd.start_steps:
             action = int(rng.integers(env.action_space.n))
@@ -173,30 +200,22 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
         obs = next_obs
         step += 1
         bar.update(1)
-        ep_return += reward
-        ep_len += 1
-        ep_speeds.append(info["speed"])
-        ep_interventions += int(info.get("shield", {}).get("intervened", False))
+        log.add(reward, info)
         if step >= cfg.sacd.start_steps and step % cfg.sacd.update_every == 0 and buffer.size >= cfg.sacd.batch_size:
             model.update(buffer.sample(cfg.sacd.batch_size, rng))
         if step % cfg.sacd.target_update_every == 0:
             model.hard_update()
         if terminated or truncated:
             episode += 1
-            rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": ep_return,
-                         "length": ep_len, "avg_speed": float(np.mean(ep_speeds)),
-                         "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
-                         "interventions": ep_interventions})
+            log.close(step, episode, info)
             if episode % cfg.eval_every_episodes == 0:
-                rows.append({"kind": "eval", "step": step, "episode": episode, "length": "",
-                             **evaluate(greedy, cfg, cfg.eval_episodes)})
+                log.evaluation(step, episode, evaluate(greedy, cfg, cfg.eval_episodes))
             obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-            ep_return, ep_len, ep_speeds, ep_interventions = 0.0, 0, [], 0
         if step % cfg.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
     final = evaluate(greedy, cfg, cfg.eval_episodes)
-    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **final})
+    log.evaluation(step, episode, final)
     save_checkpoint()
     checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
     return {"step": step, "episode": episode, "final_eval": final}
@@ -246,29 +265,18 @@ def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         checkpoint.save(ckpt_path, {**payload(), **state})
         atomic_write_text(out / "metrics.csv", _csv(state["rows"]))
 
-    class Logger(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.ep = {"return": 0.0, "length": 0, "speeds": [], "interventions": 0}
+    log = EpisodeLog(state["rows"])
 
+    class Logger(BaseCallback):
         def _on_step(self) -> bool:
             info, done, reward = self.locals["infos"][0], self.locals["dones"][0], self.locals["rewards"][0]
             state["step"] += 1
-            ep = self.ep
-            ep["return"] += float(reward)
-            ep["length"] += 1
-            ep["speeds"].append(info["speed"])
-            ep["interventions"] += int(info.get("shield", {}).get("intervened", False))
+            log.add(reward, info)
             if done:
                 state["episode"] += 1
-                state["rows"].append({"kind": "train", "step": state["step"], "episode": state["episode"],
-                                      "episodes": 1, "return": ep["return"], "length": ep["length"],
-                                      "avg_speed": float(np.mean(ep["speeds"])),
-                                      "collision_rate": float(info["crashed"]),
-                                      "success_rate": float(info["success"]), "interventions": ep["interventions"]})
+                log.close(state["step"], state["episode"], info)
                 if state["episode"] % cfg.eval_every_episodes == 0:
-                    state["rows"].append({"kind": "eval", "step": state["step"], "episode": state["episode"],
-                                          "length": "", **evaluate(greedy, cfg, cfg.eval_episodes)})
-                self._on_training_start()
+                    log.evaluation(state["step"], state["episode"], evaluate(greedy, cfg, cfg.eval_episodes))
             if state["step"] % cfg.checkpoint_every == 0:
                 save_checkpoint()
             return True
@@ -278,34 +286,10 @@ def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         model.learn(total_timesteps=remaining, reset_num_timesteps=False, callback=Logger(),
                     progress_bar=False)
     final = evaluate(greedy, cfg, cfg.eval_episodes)
-    state["rows"].append({"kind": "eval", "step": state["step"], "episode": state["episode"], "length": "", **final})
+    log.evaluation(state["step"], state["episode"], final)
     save_checkpoint()
     checkpoint.save(out / "model.pt", payload())
     return {"step": state["step"], "episode": state["episode"], "final_eval": final}
-
-
-class EpisodeLog:
-    """Per-episode training statistics, appended to the metric rows when an episode ends."""
-
-    def __init__(self, rows: list[dict]) -> None:
-        self.rows = rows
-        self.clear()
-
-    def clear(self) -> None:
-        self.ret, self.length, self.speeds, self.interventions = 0.0, 0, [], 0
-
-    def add(self, reward: float, info: dict) -> None:
-        self.ret += float(reward)
-        self.length += 1
-        self.speeds.append(info["speed"])
-        self.interventions += int(info.get("shield", {}).get("intervened", False))
-
-    def close(self, step: int, episode: int, info: dict) -> None:
-        self.rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": self.ret,
-                          "length": self.length, "avg_speed": float(np.mean(self.speeds)),
-                          "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
-                          "interventions": self.interventions})
-        self.clear()
 
 
 def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
@@ -364,8 +348,7 @@ def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                 episode += 1
                 log.close(step, episode, info)
                 if episode % cfg.eval_every_episodes == 0:
-                    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "",
-                                 **evaluate(greedy, cfg, cfg.eval_episodes)})
+                    log.evaluation(step, episode, evaluate(greedy, cfg, cfg.eval_episodes))
                 obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
                 if truncated:
                     batch["dones"][-1] = 0.0
@@ -378,7 +361,7 @@ def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         if step % cfg.checkpoint_every == 0:
             save_checkpoint()
     final = evaluate(greedy, cfg, cfg.eval_episodes)
-    rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **final})
+    log.evaluation(step, episode, final)
     save_checkpoint()
     checkpoint.save(out / "model.pt", payload())
     return {"step": step, "episode": episode, "final_eval": final}
