@@ -103,6 +103,14 @@ class _Assessment:
     gaps: np.ndarray  # per object and step, the worst over the branches [m]
     jac_gaps: np.ndarray | None  # their Jacobians with respect to u
 
+    def collision_free(self, d_min: float) -> bool:
+        """No predicted gap below d_min (the heuristic shield's test)."""
+        return self.first_violation is None and self.margin >= d_min
+
+    def certifies(self, d_min: float) -> bool:
+        """Collision-free, with a safe stop in reach at the end (the optimisation shield's test)."""
+        return self.collision_free(d_min) and self.terminal_ok
+
 
 class Shield:
     """A shield of the given kind; one per environment (it keeps warm-started solvers)."""
@@ -200,14 +208,15 @@ class Shield:
         d_min = self.settings.d_min
         first = self.assess(self.predictor.predict(snap, [proposed])[0])
         cand = self._candidate(proposed, first, "heuristic")
-        cand.certified = first.first_violation is None and first.margin >= d_min
+        cand.certified = first.collision_free(d_min)
         if cand.certified:
             return cand, [cand]
         others = [a for a in ACTIONS if a != proposed]
         results = [cand]
         for a, pred in zip(others, self.predictor.predict(snap, others)):
-            c = self._candidate(a, self.assess(pred), "heuristic")
-            c.certified = c.first_violation_step is None and c.margin >= d_min
+            assessment = self.assess(pred)
+            c = self._candidate(a, assessment, "heuristic")
+            c.certified = assessment.collision_free(d_min)
             results.append(c)
         return _best(results, order, self.settings.tie_tolerance, certified_only=False), results
 
@@ -215,7 +224,7 @@ class Shield:
     def _optimisation(self, snap, proposed, order):
         s = self.settings
         first = self.assess(self.predictor.predict(snap, [proposed])[0])
-        if first.first_violation is None and first.margin >= s.d_min and first.terminal_ok:
+        if first.certifies(s.d_min):
             cand = self._candidate(proposed, first, "nominal")
             cand.certified = True
             return cand, [cand]
@@ -251,7 +260,7 @@ class Shield:
         results = []
         for a, n in zip(actions, nominal):
             r = self._candidate(a, n, "not solved")
-            r.certified = n.first_violation is None and n.margin >= s.d_min and n.terminal_ok
+            r.certified = n.certifies(s.d_min)
             results.append(r)
         current = list(nominal)
         live = list(range(k))
@@ -287,7 +296,7 @@ class Shield:
             for (c, qp), pred in zip(solved, rechecked):
                 check = self.assess(pred)
                 r = results[c]
-                ok = check.first_violation is None and check.margin >= s.d_min and check.terminal_ok
+                ok = check.certifies(s.d_min)
                 r.optimised_t = qp.t
                 if (ok and not r.certified) or (ok == r.certified and check.margin > r.margin):
                     r.certified = ok
