@@ -315,12 +315,9 @@ def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
     atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
 
-    def payload() -> dict:
-        return {"algo": "acktr", "obs_dim": obs_dim, "n_actions": model.n_actions, "config": _jsonable(cfg),
-                "model": model.state_dict()}
-
     def save_checkpoint() -> None:
-        checkpoint.save(ckpt_path, {**payload(), "kfac": model.kfac.state_dict(), "rng": rng.bit_generator.state,
+        checkpoint.save(ckpt_path, {**_policy_payload(model, cfg, obs_dim), "kfac": model.kfac.state_dict(),
+                                    "rng": rng.bit_generator.state,
                                     "torch_gen": gen.get_state(), "step": step, "episode": episode, "rows": rows})
         atomic_write_text(out / "metrics.csv", _csv(rows))
 
@@ -363,7 +360,7 @@ def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     final = evaluate(greedy, cfg, cfg.eval_episodes)
     log.evaluation(step, episode, final)
     save_checkpoint()
-    checkpoint.save(out / "model.pt", payload())
+    checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
     return {"step": step, "episode": episode, "final_eval": final}
 
 
