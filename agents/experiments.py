@@ -1,0 +1,180 @@
+"""Experiment grids: methods × shields × T_n × seeds, each run a curriculum easy → medium → hard.
+
+    python -m agents.experiments GRID [--jobs 2] [--ray] [--root results/runs] [--list]
+
+A run lives in ROOT/<run>/<mode>/: agents.train's files plus test.json, the
+SPEC §1 test metrics of that stage's final policy. A stage with test.json is
+skipped and one with a checkpoint resumes, so the same command picks up an
+interrupted grid. The medium and hard stages start from the weights of the
+stage before (--init-from). Runs are independent chains: they go to a process
+pool of --jobs workers, or to a Ray cluster with --ray.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+from shieldopt.io import atomic_write_json
+from shieldopt.provenance import provenance
+
+CURRICULUM = ("easy", "medium", "hard")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Env steps per curriculum stage and episodes per evaluation: the one place a grid's budget is set."""
+
+    easy: int = 10_000
+    medium: int = 5_000
+    hard: int = 5_000
+    eval_episodes: int = 10  # every 50 training episodes
+    test_episodes: int = 100  # SPEC §1: at least 100 per mode
+    checkpoint_every: int = 2_000
+
+
+@dataclass(frozen=True)
+class Run:
+    algo: str
+    shield: str  # none | heuristic | optimisation
+    horizon: int
+    seed: int
+
+    @property
+    def name(self) -> str:
+        shield = {"none": "none", "heuristic": f"heur_T{self.horizon}", "optimisation": f"opt_T{self.horizon}"}[self.shield]
+        return f"{self.algo}_{shield}_s{self.seed}"
+
+
+def _seeds(*runs_of_seed) -> list[Run]:
+    return [run for group in runs_of_seed for run in group]
+
+
+# Headline rows (SPEC: at least 3 seeds): Safe SACD at T_n = 7 with both shields, and SAC-Discrete.
+# Listed seed by seed so that an interrupted grid has every headline method at seed 0 first.
+HEADLINE = _seeds(*[[Run("sacd", "optimisation", 7, s), Run("sacd", "heuristic", 7, s), Run("sacd", "none", 7, s)]
+                    for s in range(3)])
+TABLE3 = HEADLINE + [Run("sacd", shield, h, 0) for h in (3, 9) for shield in ("optimisation", "heuristic")]
+BASELINES = [Run(algo, "none", 7, 0) for algo in ("ppo", "a2c", "acktr")]
+TABLE4 = [r for r in HEADLINE if r.shield != "heuristic"] + BASELINES
+
+GRIDS: dict[str, tuple[list[Run], Budget]] = {
+    "table3": (TABLE3, Budget()),
+    "table4": (TABLE4, Budget()),
+    # Both tables; runs they share (SAC-Discrete, Safe SACD T_n = 7) are trained once.
+    "paper": (HEADLINE + TABLE3[len(HEADLINE):] + BASELINES, Budget()),
+    # A few hundred steps per stage, for the tests and for trying the runner out.
+    "smoke": ([Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0)],
+              Budget(easy=300, medium=150, hard=150, eval_episodes=1, test_episodes=2, checkpoint_every=100)),
+}
+
+
+def run_chain(run: Run, budget: Budget, root: str) -> dict:
+    """Train and test the stages of one run that are not done yet; returns {mode: 'done'|'trained'|'skipped'}."""
+    import torch
+
+    from agents.evaluation import test_policy
+    from agents.sacd import SACDConfig
+    from agents.train import TrainConfig, make, train
+
+    torch.set_num_threads(1)  # one core per run: --jobs runs share the machine
+    status, previous = {}, None
+    for mode in CURRICULUM:
+        out = Path(root) / run.name / mode
+        # A curriculum stage starts from trained weights: act with them at once, no uniform warm-up.
+        sacd = SACDConfig() if previous is None else replace(SACDConfig(), start_steps=0)
+        cfg = TrainConfig(algo=run.algo, shield=run.shield, horizon=run.horizon, mode=mode,
+                          steps=getattr(budget, mode), seed=run.seed, out=str(out),
+                          init_from=None if previous is None else str(previous / "model.pt"),
+                          eval_episodes=budget.eval_episodes, checkpoint_every=budget.checkpoint_every, sacd=sacd)
+        previous = out
+        if (out / "test.json").exists():
+            status[mode] = "skipped"
+            continue
+        t0 = time.perf_counter()
+        if not (out / "model.pt").exists():
+            train(cfg, resume=(out / "checkpoint.pt").exists(), progress=False)
+        trained_s = time.perf_counter() - t0
+        result = test_policy(out / "model.pt", lambda: make(cfg), budget.test_episodes)
+        atomic_write_json(out / "test.json", {"run": run.name, "mode": mode, **asdict(run), "budget": asdict(budget),
+                                              "train_s": trained_s, "test_s": time.perf_counter() - t0 - trained_s,
+                                              "test": result, "provenance": provenance()})
+        status[mode] = "done"
+        print(f"{time.strftime('%H:%M:%S')} {run.name}/{mode}: trained {trained_s:.0f} s, tested {budget.test_episodes} "
+              f"episodes: {result['collisions']} collisions, {result['avg_speed']:.2f} m/s", flush=True)
+    return status
+
+
+def _worker(run: Run, budget: Budget, root: str) -> tuple[str, dict | str]:
+    try:
+        return run.name, run_chain(run, budget, root)
+    except Exception:  # one failed run must not stop the grid; its traceback goes to the log
+        return run.name, "failed:\n" + traceback.format_exc()
+
+
+def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False) -> int:
+    runs, budget = GRIDS[name]
+    Path(root).mkdir(parents=True, exist_ok=True)
+    atomic_write_json(Path(root) / f"grid_{name}.json", {"grid": name, "budget": asdict(budget),
+                                                          "runs": [{"name": r.name, **asdict(r)} for r in runs],
+                                                          "provenance": provenance()})
+    if use_ray:
+        import ray
+
+        ray.init(address=os.environ.get("RAY_ADDRESS"), ignore_reinit_error=True)
+        remote = ray.remote(num_cpus=1)(_worker)
+        results = ray.get([remote.remote(r, budget, root) for r in runs])
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = [pool.submit(_worker, r, budget, root) for r in runs]
+            results = []
+            for future in as_completed(futures):
+                results.append(future.result())
+                print(f"{time.strftime('%H:%M:%S')} {results[-1][0]}: {results[-1][1]}", flush=True)
+    failed = [n for n, s in results if isinstance(s, str)]
+    if use_ray:
+        for n, s in results:
+            print(f"{n}: {s}")
+    print(f"grid {name}: {len(runs) - len(failed)} of {len(runs)} runs complete" +
+          (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    return 1 if failed else 0
+
+
+def main(argv=None) -> int:
+    class Parser(argparse.ArgumentParser):
+        def error(self, message):
+            self.exit(2, f"agents.experiments: error: {message}\n")
+
+    p = Parser(prog="python -m agents.experiments", description=__doc__.splitlines()[0])
+    p.add_argument("grid", help=" | ".join(GRIDS))
+    p.add_argument("--root", default="results/runs", help="folder that holds one sub-folder per run")
+    p.add_argument("--jobs", type=int, default=2, help="runs in parallel on this machine")
+    p.add_argument("--ray", action="store_true", help="run on the Ray cluster at $RAY_ADDRESS (or a local one)")
+    p.add_argument("--list", action="store_true", help="print the grid's runs and budget, run nothing")
+    args = p.parse_args(argv)
+    if args.grid not in GRIDS:
+        p.error(f"unknown grid {args.grid!r}; expected one of {list(GRIDS)}")
+    if args.jobs <= 0:
+        p.error(f"--jobs must be positive, got {args.jobs}")
+    runs, budget = GRIDS[args.grid]
+    if args.list:
+        print(f"budget: {asdict(budget)}")
+        for r in runs:
+            print(r.name)
+        return 0
+    if args.ray:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            p.error("--ray needs Ray: pip install 'ray[default]'")
+    return run_grid(args.grid, args.root, args.jobs, args.ray)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
