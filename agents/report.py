@@ -1,0 +1,193 @@
+"""Tables and learning-curve figures from the recorded experiment runs.
+
+    python -m agents.report [--root results/runs] [--out results]
+
+Reads ROOT/<run>/<mode>/{test.json, metrics.csv, config.json} as written by
+`python -m agents.experiments` and writes
+  OUT/tables/table3.{md,csv}   Safe SACD by shield and horizon T_n, and no shield
+  OUT/tables/table4.{md,csv}   by method
+  OUT/figures/curves_by_horizon.png, OUT/figures/curves_by_method.png
+Rows pool the test episodes of every seed of a method; a stage that has not
+finished yet is left out and the seeds column says how many went in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shieldopt.io import atomic_write_bytes, atomic_write_text
+from shieldopt.stats import wilson_interval
+
+MODES = ("easy", "medium", "hard")
+ALGO_NAMES = {"sacd": "SAC-Discrete", "ppo": "PPO", "a2c": "A2C", "acktr": "ACKTR"}
+
+
+@dataclass(frozen=True)
+class Method:
+    algo: str
+    shield: str
+    horizon: int
+
+    @property
+    def label(self) -> str:
+        if self.shield == "none":
+            return ALGO_NAMES[self.algo]
+        return f"Safe SACD, {self.shield} shield, T_n={self.horizon}"
+
+
+TABLE3 = [Method("sacd", "none", 7)] + [Method("sacd", s, h) for s in ("heuristic", "optimisation") for h in (3, 7, 9)]
+TABLE4 = [Method(a, "none", 7) for a in ("acktr", "ppo", "a2c", "sacd")] + [Method("sacd", s, 7) for s in ("heuristic", "optimisation")]
+COLUMNS = ("method", "mode", "seeds", "episodes", "collisions", "collision_rate", "collision_lo", "collision_hi",
+           "avg_speed", "speed_sd", "return", "return_sd", "success_rate", "success_lo", "success_hi",
+           "intervention_rate", "train_episodes", "train_collisions", "train_steps")
+
+
+def method_of(test: dict) -> Method:
+    return Method(test["algo"], test["shield"], test["horizon"] if test["shield"] != "none" else 7)
+
+
+def load_stages(root: Path) -> dict[tuple[Method, str], list[Path]]:
+    """(method, mode) -> the stage folders that have a test.json, one per seed."""
+    stages: dict[tuple[Method, str], list[Path]] = {}
+    for path in sorted(root.glob("*/*/test.json")):
+        test = json.loads(path.read_text())
+        stages.setdefault((method_of(test), test["mode"]), []).append(path.parent)
+    return stages
+
+
+def train_rows(stage: Path) -> list[dict]:
+    return [r for r in csv.DictReader((stage / "metrics.csv").open())]
+
+
+def row(method: Method, mode: str, stages: list[Path]) -> dict:
+    episodes = [e for s in stages for e in json.loads((s / "test.json").read_text())["test"]["per_episode"]]
+    n = len(episodes)
+    crashes = sum(e["crashed"] for e in episodes)
+    successes = sum(e["success"] for e in episodes)
+    steps = sum(e["length"] for e in episodes)
+    speeds = np.array([e["avg_speed"] for e in episodes])
+    returns = np.array([e["return"] for e in episodes])
+    train = [r for s in stages for r in train_rows(s) if r["kind"] == "train"]
+    c_lo, c_hi = wilson_interval(crashes, n)
+    s_lo, s_hi = wilson_interval(successes, n)
+    return {"method": method.label, "mode": mode, "seeds": len(stages), "episodes": n, "collisions": crashes,
+            "collision_rate": crashes / n, "collision_lo": c_lo, "collision_hi": c_hi,
+            "avg_speed": sum(e["speed_sum"] for e in episodes) / steps, "speed_sd": float(speeds.std(ddof=1)),
+            "return": float(returns.mean()), "return_sd": float(returns.std(ddof=1)),
+            "success_rate": successes / n, "success_lo": s_lo, "success_hi": s_hi,
+            "intervention_rate": sum(e["interventions"] for e in episodes) / steps,
+            "train_episodes": len(train), "train_collisions": int(sum(float(r["collision_rate"]) for r in train)),
+            "train_steps": sum(int(r["length"]) for r in train)}
+
+
+def table(methods: list[Method], stages: dict) -> list[dict]:
+    return [row(m, mode, stages[(m, mode)]) for m in methods for mode in MODES if (m, mode) in stages]
+
+
+def to_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def to_markdown(rows: list[dict], title: str) -> str:
+    lines = [f"# {title}", "",
+             "Test episodes pooled over the training seeds (every seed is tested on the same episodes, env seeds "
+             "20000000 + i). Rates with Wilson 95% "
+             "intervals; speed is the mean over all test steps ± the sd of per-episode means; interventions are "
+             "the share of test decisions the shield changed; training collisions count training episodes that "
+             "ended in a crash. Regenerate: `python -m agents.report`.", "",
+             "| method | mode | seeds | collision rate [95% CI] | avg speed [m/s] | return | merge success [95% CI] "
+             "| interventions | training collisions |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(
+            f"| {r['method']} | {r['mode']} | {r['seeds']} | {r['collisions']}/{r['episodes']} = {r['collision_rate']:.3f} "
+            f"[{r['collision_lo']:.3f}, {r['collision_hi']:.3f}] | {r['avg_speed']:.2f} ± {r['speed_sd']:.2f} "
+            f"| {r['return']:.1f} ± {r['return_sd']:.1f} | {r['success_rate']:.2f} [{r['success_lo']:.2f}, "
+            f"{r['success_hi']:.2f}] | {r['intervention_rate']:.3f} | {r['train_collisions']}/{r['train_episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def curves(methods: list[Method], stages: dict, path: Path, title: str) -> None:
+    """Evaluation return and speed against env steps, one column per mode: the mean over seeds, seeds thin."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7.5), sharex="col")
+    for m_index, method in enumerate(methods):
+        colour = f"C{m_index}"
+        for col, mode in enumerate(MODES):
+            runs = [[r for r in train_rows(s) if r["kind"] == "eval"] for s in stages.get((method, mode), [])]
+            runs = [r for r in runs if r]
+            if not runs:
+                continue
+            grid = np.linspace(max(int(r[0]["step"]) for r in runs), min(int(r[-1]["step"]) for r in runs), 50)
+            for ax, key in zip(axes[:, col], ("return", "avg_speed")):
+                ys = []
+                for r in runs:
+                    x, y = [int(v["step"]) for v in r], [float(v[key]) for v in r]
+                    ax.plot(x, y, color=colour, alpha=0.3, lw=0.8, marker=".")
+                    ys.append(np.interp(grid, x, y))
+                ax.plot(grid, np.mean(ys, axis=0), color=colour, lw=2,
+                        label=f"{method.label} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+            axes[0, col].set_title(f"{mode} mode")
+    for col in range(3):
+        axes[0, col].set_ylabel("evaluation return")
+        axes[1, col].set_ylabel("average speed [m/s]")
+        axes[1, col].set_xlabel("env steps in this curriculum stage")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.08, 1, 0.96))
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_report(root: Path, out: Path) -> list[Path]:
+    stages = load_stages(root)
+    written = []
+    for name, methods, title in (("table3", TABLE3, "Table III: Safe SACD by shield and horizon T_n"),
+                                 ("table4", TABLE4, "Table IV: by method")):
+        rows = table(methods, stages)
+        for ext, text in (("csv", to_csv(rows)), ("md", to_markdown(rows, title))):
+            path = out / "tables" / f"{name}.{ext}"
+            atomic_write_text(path, text)
+            written.append(path)
+    for name, methods, title in (("curves_by_horizon", TABLE3, "Safe SACD by shield and T_n (evaluation every 50 episodes)"),
+                                 ("curves_by_method", TABLE4[:5], "By method (evaluation every 50 episodes)")):
+        path = out / "figures" / f"{name}.png"
+        curves(methods, stages, path, title)
+        written.append(path)
+    return written
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m agents.report", description=__doc__.splitlines()[0])
+    p.add_argument("--root", type=Path, default=Path("results/runs"))
+    p.add_argument("--out", type=Path, default=Path("results"))
+    args = p.parse_args(argv)
+    if not args.root.is_dir():
+        print(f"agents.report: error: no runs folder {args.root}", file=sys.stderr)
+        return 2
+    for path in write_report(args.root, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

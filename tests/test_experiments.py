@@ -1,0 +1,75 @@
+"""The experiment runner (curriculum chains, skip and resume) and the report built from its runs."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("torch")
+
+from agents.experiments import GRIDS, Budget, Run, run_chain  # noqa: E402
+from agents.report import write_report  # noqa: E402
+
+TINY = Budget(easy=200, medium=100, hard=100, eval_episodes=1, test_episodes=2, checkpoint_every=100)
+RUNS = [Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0)]
+
+
+@pytest.fixture(scope="module")
+def grid_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    for run in RUNS:
+        assert run_chain(run, TINY, str(root)) == {"easy": "done", "medium": "done", "hard": "done"}
+    return root
+
+
+def test_a_chain_trains_every_stage_from_the_one_before(grid_root):
+    for run in RUNS:
+        for mode, previous in (("easy", None), ("medium", "easy"), ("hard", "medium")):
+            stage = grid_root / run.name / mode
+            config = json.loads((stage / "config.json").read_text())
+            assert config["mode"] == mode and config["steps"] == getattr(TINY, mode)
+            assert config["init_from"] == (None if previous is None else str(grid_root / run.name / previous / "model.pt"))
+            test = json.loads((stage / "test.json").read_text())
+            assert test["test"]["episodes"] == TINY.test_episodes == len(test["test"]["per_episode"])
+            assert test["shield"] == run.shield and test["budget"]["easy"] == TINY.easy
+
+
+def test_finished_stages_are_skipped_and_a_lost_stage_is_redone(grid_root):
+    run = RUNS[0]
+    hard = grid_root / run.name / "hard"
+    before = (grid_root / run.name / "easy" / "test.json").stat().st_mtime_ns
+    (hard / "test.json").unlink()
+    (hard / "model.pt").unlink()
+    assert run_chain(run, TINY, str(grid_root)) == {"easy": "skipped", "medium": "skipped", "hard": "done"}
+    assert (grid_root / run.name / "easy" / "test.json").stat().st_mtime_ns == before
+    assert (hard / "model.pt").exists()
+
+
+def test_report_pools_the_test_episodes(grid_root, tmp_path):
+    write_report(grid_root, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "tables" / "table3.csv").open()))
+    assert {(r["method"], r["mode"]) for r in rows} == {
+        (m, mode) for m in ("SAC-Discrete", "Safe SACD, optimisation shield, T_n=3") for mode in ("easy", "medium", "hard")}
+    for r in rows:
+        name = "sacd_none_s0" if r["method"] == "SAC-Discrete" else "sacd_opt_T3_s0"
+        test = json.loads((grid_root / name / r["mode"] / "test.json").read_text())["test"]
+        assert int(r["collisions"]) == test["collisions"] and int(r["episodes"]) == test["episodes"]
+        assert float(r["avg_speed"]) == pytest.approx(test["avg_speed"])
+    assert "| SAC-Discrete | easy | 1 |" in (tmp_path / "tables" / "table3.md").read_text()
+    assert (tmp_path / "figures" / "curves_by_horizon.png").stat().st_size > 10_000
+
+
+def test_grids_hold_three_seeds_of_the_headline_rows():
+    runs, _ = GRIDS["paper"]
+    names = [r.name for r in runs]
+    assert len(names) == len(set(names))
+    for prefix in ("sacd_opt_T7", "sacd_heur_T7", "sacd_none"):
+        assert {f"{prefix}_s{s}" for s in range(3)} <= set(names)
+
+
+@pytest.mark.parametrize("args, message", [(["nogrid"], "unknown grid"), (["smoke", "--jobs", "0"], "--jobs")])
+def test_bad_arguments_exit_2(args, message):
+    proc = subprocess.run([sys.executable, "-m", "agents.experiments", *args], capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
