@@ -31,9 +31,9 @@ CURRICULUM = ("easy", "medium", "hard")
 class Budget:
     """Env steps per curriculum stage and episodes per evaluation: the one place a grid's budget is set."""
 
-    easy: int = 10_000
-    medium: int = 5_000
-    hard: int = 5_000
+    easy: int = 20_000
+    medium: int = 10_000
+    hard: int = 10_000
     eval_episodes: int = 10  # every 50 training episodes
     test_episodes: int = 100  # SPEC §1: at least 100 per mode
     checkpoint_every: int = 2_000
