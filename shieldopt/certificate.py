@@ -25,7 +25,8 @@ class CandidateResult:
     optimised_t: float | None = None  # t* of the QP [m]
     iterations: int = 0  # OSQP iterations, summed over the SQP iterations
     solve_ms: float = 0.0  # OSQP time, summed [ms]
-    binding: list[int] | None = None  # [object, simulation step] of the minimum gap; object N is the obstacle
+    binding: list[int] | None = None  # [object, simulation step] of the minimum gap; object N is the obstacle,
+    # N + 1 the bound on every unmodelled vehicle
     first_violation_step: int | None = None  # first simulation step with a gap below d_min
     correction: list[float] = field(default_factory=list)  # u* per policy step [m/s²]
     certified: bool = False

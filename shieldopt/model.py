@@ -466,6 +466,7 @@ class Prediction:
     jac_a: np.ndarray | None = None  # (M, T_n)
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u
     cut_in: "Prediction | None" = None  # the same candidate with every possible cut-in made
+    unmodelled_gap: np.ndarray | None = None  # (M,) lower bound on the gap to any unmodelled vehicle [m]
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:

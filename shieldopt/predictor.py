@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, Geometry, ModelSpec, Prediction,
+from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, VEHICLE_LENGTH, VEHICLE_WIDTH, Geometry, ModelSpec, Prediction,
                              attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
 from shieldopt.snapshot import RoadArrays, lane_change_conflict, possible_cut_in, predicted_target_lane
 
@@ -38,6 +38,9 @@ class Snapshot:
     digest: str  # hash of the inputs, for certificates
     cut_in_params: np.ndarray | None = None  # the same, with every possible cut-in made (None if none)
     cut_ins: list = None  # indices of the neighbours that might cut in
+    # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
+    # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
+    unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def candidate_params(self, action: int, cut_in: bool = False) -> np.ndarray:
         p = (self.cut_in_params if cut_in else self.params).copy()
@@ -65,6 +68,19 @@ def ego_target(ego, action: int, network) -> tuple[float, tuple]:
         index = int(ego.speed_to_index(ego.speed)) + (1 if action == FASTER else -1)
         speed = float(ego.index_to_speed(int(np.clip(index, 0, ego.target_speeds.size - 1))))
     return speed, lane
+
+
+def unmodelled_gaps(pred: Prediction, envelope) -> np.ndarray:
+    """Per simulation step, a lower bound on the gap to any unmodelled vehicle (inf if there is none)."""
+    m = pred.gaps.shape[1]
+    if envelope is None:
+        return np.full(m, np.inf)
+    lo, hi, half = envelope
+    x_e, psi = pred.traj[0, 0, 1:], pred.traj[0, 2, 1:]
+    half_e = VEHICLE_LENGTH / 2 * np.abs(np.cos(psi)) + VEHICLE_WIDTH / 2 * np.abs(np.sin(psi))
+    # Distance from the ego's x to the interval the vehicle can reach; 0 inside it.
+    reach = np.maximum(np.maximum(lo - x_e, x_e - hi), 0.0)
+    return (reach - half[:, None] - half_e).min(axis=0)
 
 
 class Predictor:
@@ -158,8 +174,34 @@ class Predictor:
                 block[:] = 0.0
                 self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step)
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
+        lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, cut_in_params,
-                        [j for j, *_ in cut_ins])
+                        [j for j, *_ in cut_ins], self.unmodelled_envelope(base, neighbours, lanes))
+
+    def unmodelled_envelope(self, base, neighbours, lanes: set[int]):
+        """Reachable x-intervals of the vehicles on or beside the ego's lanes that are not modelled.
+
+        The model predicts N neighbours; a certificate must not claim a gap that
+        an unmodelled vehicle could close. Each one is bounded by its hardest
+        braking (ACC_MAX, or its speed per second once crashed, as highway-env
+        stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
+        """
+        ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
+        others = [v for v in base.road.vehicles if v is not ego and id(v) not in modelled
+                  and min(abs(scenario.lane_number(v.lane_index) - lane) for lane in lanes) <= 1]
+        if not others:
+            return None
+        t = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
+        x0 = np.array([v.position[0] for v in others])[:, None]
+        v0 = np.maximum(np.array([v.speed for v in others]), 0.0)[:, None]
+        a_up = np.array([getattr(v, "COMFORT_ACC_MAX", 3.0) for v in others])[:, None]
+        a_down = np.array([max(getattr(v, "ACC_MAX", 6.0), v.speed if v.crashed else 0.0) for v in others])[:, None]
+        t_stop = v0 / a_down
+        lo = x0 + np.where(t < t_stop, v0 * t - 0.5 * a_down * t ** 2, v0 ** 2 / (2 * a_down))
+        hi = x0 + v0 * t + 0.5 * a_up * t ** 2
+        # The widest x-extent a box of this size has at any heading.
+        half = np.array([np.hypot(v.LENGTH, v.WIDTH) / 2 for v in others])
+        return lo, hi, half
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch) -> None:
         """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego)."""
@@ -220,4 +262,6 @@ class Predictor:
                 attach_sensitivities(preds[k:], outs, t)
         for c in range(k, k * branches):
             preds[c - k].cut_in = preds[c]
+        for pred in preds[:k]:
+            pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled)
         return preds[:k]

@@ -172,11 +172,19 @@ class Shield:
             leaders = leaders | b_leaders
             overlap = overlap | b_overlap
         masked = np.where(overlap, gaps, np.inf)
+        # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
+        # The paper's heuristic shield looks at the modelled vehicles alone.
+        envelope = np.full(gaps.shape[1], np.inf)
+        if self.kind == "optimisation" and pred.unmodelled_gap is not None:
+            envelope = pred.unmodelled_gap
+        if self.kind == "optimisation" and pred.cut_in is not None and pred.cut_in.unmodelled_gap is not None:
+            envelope = np.minimum(envelope, pred.cut_in.unmodelled_gap)
+        masked = np.vstack([masked, envelope])
         flat = int(np.argmin(masked))
         j, m = divmod(flat, masked.shape[1])
         margin = float(min(masked[j, m], s.t_cap))
         binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
-        violations = np.flatnonzero((overlap & (gaps < s.d_min)).any(axis=0))
+        violations = np.flatnonzero((masked < s.d_min).any(axis=0))
         first = int(violations[0]) + 1 if violations.size else None
         terminal_ok = bool(np.all(slack[leaders] >= -1e-6))
         return _Assessment(margin, binding, first, terminal_ok, overlap, leaders, slack, gaps, jac)

@@ -161,3 +161,34 @@ def test_sb3_trains_through_the_wrapper_unchanged():
     action, _ = model.predict(env.reset()[0], deterministic=True)
     _, _, _, _, info = env.step(action)
     assert "shield" in info
+
+
+@pytest.mark.parametrize("envelope", [True, False])
+def test_certificates_bound_the_unmodelled_vehicles(envelope, monkeypatch):
+    """With one modelled neighbour in hard traffic most vehicles are unmodelled: without their
+    reachable-set bound the certificates are refuted (the negative control), with it they hold."""
+    from shieldopt.predictor import Predictor
+    from shieldopt.recheck import recheck
+
+    if not envelope:
+        monkeypatch.setattr(Predictor, "unmodelled_envelope", lambda self, *args: None)
+    shield = Shield("optimisation", 7, n_neighbours=1)
+    verdicts = []
+
+    def on_decision(env, decision):
+        cert = decision.certificate.to_dict()
+        if cert["certified"]:
+            verdicts.append(recheck(env, cert, shield.settings.lateral_margin).violated)
+
+    env = ShieldWrapper(shieldopt.make_env("hard"), shield, on_decision=on_decision)
+    for seed in range(2):
+        env.reset(seed=seed)
+        for t in range(30):
+            _, _, terminated, truncated, _ = env.step(3 if t % 3 else 1)
+            if terminated or truncated:
+                break
+    assert len(verdicts) > 20
+    if envelope:
+        assert not any(verdicts)
+    else:
+        assert sum(verdicts) > 5

@@ -1,0 +1,112 @@
+"""Why certificates are refuted: classify every refuted optimisation-shield certificate by cause.
+
+    python scripts/refutation_causes.py [--episodes 30] [--seed 1] [--policy random] [--out FILE.json]
+
+Runs the policy under the optimisation shield (T_n = 7) in every mode and
+re-checks each certified decision as `shieldopt verify` does. For a refuted
+one it finds the object that gives the simulator's smallest gap and sorts the
+refutation into one cause:
+  unmodelled    the object is not among the shield's modelled neighbours
+  lane_change   a modelled neighbour whose lane or target lane in the simulation
+                differs from what the model held (MOBIL decided, or aborted, later)
+  ego_lateral   the ego's own lateral motion differs (a lane change the ego aborted)
+  longitudinal  same lanes as predicted: an IDM or controller mismatch
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+import shieldopt
+from shieldopt.drivers import POLICIES
+from shieldopt.io import atomic_write_json
+from shieldopt.provenance import provenance
+from shieldopt.recheck import _gap, recheck, simulate_plan
+from shieldopt.shield import Shield
+from shieldopt.wrapper import ShieldWrapper
+
+
+def classify(env, shield: Shield, cert: dict) -> dict:
+    base = env.unwrapped
+    snap = shield.predictor.snapshot(env)
+    modelled = {id(v) for v in snap.neighbours if v is not None}
+    if snap.obstacle is not None:
+        modelled.add(id(snap.obstacle))
+    start = {id(v): (tuple(v.lane_index), tuple(v.target_lane_index)) for v in base.road.vehicles}
+    lateral = shield.settings.lateral_margin - 0.25
+    worst = (np.inf, None, None, None)
+    for k, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
+        for o in [v for v in road.vehicles if v is not ego] + list(road.objects):
+            g = _gap(ego, o, lateral)
+            if g < worst[0]:
+                worst = (g, k, o, ego)
+    gap, k, o, ego = worst
+    # The copies in simulate_plan are new objects: match them to the originals by position order.
+    originals = [v for v in base.road.vehicles] + list(base.road.objects)
+    copies = {id(c): orig for c, orig in zip(list(o.road.vehicles) + list(o.road.objects), originals)}
+    orig = copies.get(id(o))
+    if orig is None or id(orig) not in modelled:
+        cause = "unmodelled"
+    else:
+        lanes_then = start.get(id(orig))
+        lanes_now = (tuple(o.lane_index), tuple(o.target_lane_index)) if hasattr(o, "target_lane_index") else lanes_then
+        if lanes_then is not None and lanes_now[1] != lanes_then[1]:
+            cause = "lane_change"
+        elif tuple(ego.target_lane_index) != start[id(base.vehicle)][1] and cert["executed"] not in (0, 2):
+            cause = "ego_lateral"
+        else:
+            cause = "longitudinal"
+    return {"cause": cause, "sim_gap": float(gap), "sim_step": k, "claimed": cert["margin"],
+            "object": type(o).__name__}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=30)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--policy", default="random", choices=sorted(POLICIES))
+    p.add_argument("--out", type=Path)
+    args = p.parse_args(argv)
+    policy = POLICIES[args.policy]
+    rows, counts = [], Counter()
+    decisions = 0
+    for mode in shieldopt.MODES:
+        shield = Shield("optimisation", 7)
+        found = []
+
+        def on_decision(env, decision, found=found, shield=shield):
+            cert = decision.certificate.to_dict()
+            if cert["certified"] and recheck(env, cert, shield.settings.lateral_margin).violated:
+                found.append(classify(env, shield, cert))
+
+        env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=on_decision)
+        for episode in range(args.episodes):
+            seed = args.seed * 1_000_000 + 100_000 * list(shieldopt.MODES).index(mode) + episode
+            rng = np.random.default_rng(seed)
+            obs, _ = env.reset(seed=seed)
+            done = False
+            while not done:
+                obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
+                decisions += 1
+                done = terminated or truncated
+        for r in found:
+            r["mode"] = mode
+            counts[r["cause"]] += 1
+        rows += found
+        print(f"{mode}: {len(found)} refuted; causes so far {dict(counts)}", flush=True)
+    result = {"episodes_per_mode": args.episodes, "policy": args.policy, "decisions": decisions,
+              "refuted": len(rows), "causes": dict(counts), "rows": rows, "provenance": provenance()}
+    if args.out:
+        atomic_write_json(args.out, result)
+    print(json.dumps({k: result[k] for k in ("decisions", "refuted", "causes")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
