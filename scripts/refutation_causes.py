@@ -1,6 +1,7 @@
 """Why certificates are refuted: classify every refuted optimisation-shield certificate by cause.
 
-    python scripts/refutation_causes.py [--episodes 30] [--seed 1] [--policy random] [--out FILE.json]
+    python scripts/refutation_causes.py [--episodes 30] [--seed 1] [--policy random] [--modes easy,medium,hard]
+                                        [--out FILE.json]
 
 Runs the policy under the optimisation shield (T_n = 7) in every mode and
 re-checks each certified decision as `shieldopt verify` does. For a refuted
@@ -24,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 import shieldopt
-from shieldopt.drivers import POLICIES
 from shieldopt.io import atomic_write_json
 from shieldopt.provenance import provenance
 from shieldopt.recheck import _gap, recheck, simulate_plan
 from shieldopt.shield import Shield
+from shieldopt.verify import load_policy
 from shieldopt.wrapper import ShieldWrapper
 
 
@@ -70,13 +71,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=30)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--policy", default="random", choices=sorted(POLICIES))
+    p.add_argument("--policy", default="random", help="safe-sacd | idle | random | faster | PATH")
+    p.add_argument("--modes", default="easy,medium,hard")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
-    policy = POLICIES[args.policy]
+    policy = load_policy(args.policy)
     rows, counts = [], Counter()
     decisions = 0
-    for mode in shieldopt.MODES:
+    for mode in args.modes.split(","):
         shield = Shield("optimisation", 7)
         found = []
 

@@ -63,8 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--shield", choices=["heuristic", "optimisation", "none"], default="optimisation",
                         help="shield to run (default: optimisation)")
     verify.add_argument("--horizon", type=_positive_int, default=7, help="prediction horizon T_n (default: 7)")
-    verify.add_argument("--policy", default="random", metavar="idle|random|faster|PATH",
-                        help="built-in policy or a checkpoint file (default: random)")
+    verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|idle|random|faster|PATH",
+                        help="the shipped trained Safe SACD agent, a scripted policy, or a checkpoint file "
+                             "(default: safe-sacd)")
     verify.add_argument("--out", type=Path, default=Path("results/verify"),
                         help="folder for certificates.jsonl and summary.json (default: results/verify)")
     verify.add_argument("--tolerance", type=float, default=0.5,

@@ -137,6 +137,7 @@ class Predictor:
         predicted = {id(v): predicted_target_lane(v, arrays, index_of[id(v)], network, spec.dt, spec.n_steps)
                      for v in neighbours if v is not None}
         targets = {k: lane for k, (lane, _) in predicted.items()}
+        alternatives = self.mobil_alternatives(neighbours, predicted, arrays, index_of, ego_i, ego_targets, network)
         for v in neighbours:
             if v is None or tuple(targets[id(v)]) == tuple(v.lane_index):
                 continue
@@ -158,6 +159,8 @@ class Predictor:
             if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
                     and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
                 cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
+            if id(v) in alternatives and (cut_in is None or alternatives[id(v)][1] < cut_in[1]):
+                cut_in = alternatives[id(v)]  # the earlier change is the one to fear
             if cut_in is not None:
                 cut_ins.append((j, base_p, v, i, cut_in))
         if obstacle is not None:
@@ -177,6 +180,30 @@ class Predictor:
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, cut_in_params,
                         [j for j, *_ in cut_ins], self.unmodelled_envelope(base, neighbours, lanes))
+
+    def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
+        """MOBIL decisions that another candidate's ego target speed would change.
+
+        highway-env's MOBIL weighs the ego's IDM acceleration as a follower, and
+        the ego's act() sets its new target speed before the others act. The
+        shared snapshot uses today's target speed; where a candidate's speed
+        flips a neighbour's decision, that decision becomes its cut-in branch.
+        """
+        current = arrays.target_speed[ego_i]
+        speeds = sorted({t[0] for t in ego_targets.values()} - {current})
+        alternatives = {}
+        try:
+            for speed in speeds:
+                arrays.target_speed[ego_i] = speed
+                for v in neighbours:
+                    if v is None or id(v) in alternatives:
+                        continue
+                    alt = predicted_target_lane(v, arrays, index_of[id(v)], network, self.spec.dt, self.spec.n_steps)
+                    if tuple(alt[0]) != tuple(predicted[id(v)][0]):
+                        alternatives[id(v)] = alt
+        finally:
+            arrays.target_speed[ego_i] = current
+        return alternatives
 
     def unmodelled_envelope(self, base, neighbours, lanes: set[int]):
         """Reachable x-intervals of the vehicles on or beside the ego's lanes that are not modelled.

@@ -219,21 +219,24 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     firings = [m for m in mobil_firings(vehicle, dt, n_steps) if m > 0]
     if not firings or abs(vehicle.speed) < 1:
         return None
-    fire = firings[0]
-    for lane_index in network.side_lanes(vehicle.lane_index):
-        route = Geometry.route_of(lane_index)
-        if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(vehicle.position):
-            continue
-        _, new_rear = arrays.neighbours(i, route)
-        if new_rear == ego_i:
-            t = fire * dt
-            v_e = arrays.speed[ego_i]
-            t_brake = min(t, v_e / ego_braking)
-            x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
-            braking = arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
-                                    arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i])
-        else:
-            braking = arrays.idm(new_rear, i)
-        if braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
-            return lane_index, fire
+    # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
+    for fire in firings:
+        for lane_index in network.side_lanes(vehicle.lane_index):
+            route = Geometry.route_of(lane_index)
+            if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(vehicle.position):
+                continue
+            _, new_rear = arrays.neighbours(i, route)
+            if new_rear == ego_i:
+                t = fire * dt
+                v_e = arrays.speed[ego_i]
+                t_brake = min(t, v_e / ego_braking)
+                x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
+                braking = arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                        arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i])
+            elif fire == firings[0]:
+                braking = arrays.idm(new_rear, i)  # another follower: judged on today's state only
+            else:
+                continue
+            if braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+                return lane_index, fire
     return None

@@ -28,6 +28,9 @@ from shieldopt.wrapper import ShieldWrapper
 
 SHIELDS = ("heuristic", "optimisation", "none")
 BUILTIN_POLICIES = ("idle", "random", "faster")
+# The trained Safe SACD agent shipped with the package (scripts/ship_default_policy.py picks it).
+DEFAULT_POLICY = "safe-sacd"
+SHIPPED_POLICIES = {DEFAULT_POLICY: Path(__file__).resolve().parent / "data" / "safe_sacd.pt"}
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,7 @@ class VerifyConfig:
     seed: int = 0
     shield: str = "optimisation"
     horizon: int = 7
-    policy: str = "random"
+    policy: str = DEFAULT_POLICY
     out: Path = Path("results/verify")
     recheck: bool = True
     tolerance: float = DEFAULT_TOLERANCE  # [m]
@@ -60,9 +63,12 @@ def load_policy(spec: str):
     """A built-in policy by name, or a trained agent's checkpoint by path."""
     if spec in POLICIES:
         return POLICIES[spec]
-    path = Path(spec)
+    path = SHIPPED_POLICIES.get(spec, Path(spec))
+    if spec in SHIPPED_POLICIES and not path.exists():
+        raise ValueError(f"the shipped {spec} checkpoint is missing from the installation: {path}")
     if not path.exists():
-        raise ValueError(f"unknown policy {spec!r}: not one of {list(BUILTIN_POLICIES)} and no such file")
+        names = [DEFAULT_POLICY, *BUILTIN_POLICIES]
+        raise ValueError(f"unknown policy {spec!r}: not one of {names} and no such file")
     try:
         from agents.checkpoint import load_policy as load_checkpoint  # noqa: PLC0415
     except ImportError:
