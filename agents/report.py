@@ -6,6 +6,7 @@ Reads ROOT/<run>/<mode>/{test.json, metrics.csv, config.json} as written by
 `python -m agents.experiments` and writes
   OUT/tables/table3.{md,csv}   Safe SACD by shield and horizon T_n, and no shield
   OUT/tables/table4.{md,csv}   by method
+  OUT/tables/paper_comparison.md   our collision rate and speed beside the paper's
   OUT/figures/curves_by_horizon.png, OUT/figures/curves_by_method.png
 Rows pool the test episodes of every seed of a method; a stage that has not
 finished yet is left out and the seeds column says how many went in.
@@ -158,16 +159,56 @@ def curves(methods: list[Method], stages: dict, path: Path, title: str) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+# The paper's test results (collision rate, average speed [m/s]) per mode, quoted from SPEC §5
+# (the paper's Tables III and IV, 30 test episodes each). Its T_n rows use its own (heuristic) shield.
+PAPER = {
+    "SAC-Discrete": ((0.17, 25.35), (0.0, 24.59), (0.1, 22.45)),
+    "Safe SACD, heuristic shield, T_n=3": ((0.0, 26.63), (0.1, 25.75), (0.07, 23.36)),
+    "Safe SACD, heuristic shield, T_n=7": ((0.0, 27.47), (0.0, 25.51), (0.0, 25.01)),
+    "Safe SACD, heuristic shield, T_n=9": ((0.0, 26.33), (0.0, 24.99), (0.0, 24.5)),
+    "ACKTR": ((0.2, 24.42), (0.4, 20.98), (0.5, 20.33)),
+    "PPO": ((0.0, 20.06), (0.1, 16.13), (0.0, 11.17)),
+    "A2C": ((0.07, 24.46), (0.2, 22.95), (0.1, 18.13)),
+}
+
+
+def comparison(rows: list[dict]) -> str:
+    """Our collision rate and speed beside the paper's, per method and mode."""
+    ours = {(r["method"], r["mode"]): r for r in rows}
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines = ["# Ours beside the paper", "",
+             "Collision rate [95% CI] / average speed [m/s] per test mode. *Ours*: measured, episodes pooled "
+             "over seeds (see table3.md, table4.md). *Paper*: its Tables III and IV as quoted in SPEC §5 (30 test "
+             "episodes, no interval; its T_n rows used its heuristic shield). Regenerate: `python -m agents.report`.",
+             "", "| method | " + " | ".join(f"{m} ours | {m} paper" for m in MODES) + " |",
+             "|---|" + "---|---|" * len(MODES)]
+    for method in methods:
+        cells = []
+        for k, mode in enumerate(MODES):
+            r = ours.get((method, mode))
+            cells.append("–" if r is None else f"{r['collision_rate']:.2f} [{r['collision_lo']:.2f}, "
+                         f"{r['collision_hi']:.2f}] / {r['avg_speed']:.1f}")
+            paper = PAPER.get(method)
+            cells.append("–" if paper is None else f"{paper[k][0]:g} / {paper[k][1]:.2f}")
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_report(root: Path, out: Path) -> list[Path]:
     stages = load_stages(root)
     written = []
+    every = []
     for name, methods, title in (("table3", TABLE3, "Table III: Safe SACD by shield and horizon T_n"),
                                  ("table4", TABLE4, "Table IV: by method")):
         rows = table(methods, stages)
+        every += [r for r in rows if (r["method"], r["mode"]) not in {(e["method"], e["mode"]) for e in every}]
         for ext, text in (("csv", to_csv(rows)), ("md", to_markdown(rows, title))):
             path = out / "tables" / f"{name}.{ext}"
             atomic_write_text(path, text)
             written.append(path)
+    path = out / "tables" / "paper_comparison.md"
+    atomic_write_text(path, comparison(every))
+    written.append(path)
     for name, methods, title in (("curves_by_horizon", TABLE3, "Safe SACD by shield and T_n (evaluation every 50 episodes)"),
                                  ("curves_by_method", TABLE4[:5], "By method (evaluation every 50 episodes)")):
         path = out / "figures" / f"{name}.png"
