@@ -75,3 +75,12 @@ def test_grids_hold_three_seeds_of_the_headline_rows():
 def test_bad_arguments_exit_2(args, message):
     proc = subprocess.run([sys.executable, "-m", "agents.experiments", *args], capture_output=True, text=True)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_the_grid_runs_through_ray_when_it_is_installed(tmp_path, monkeypatch):
+    pytest.importorskip("ray")
+    from agents import experiments
+
+    monkeypatch.setitem(experiments.GRIDS, "tiny", ([Run("sacd", "none", 7, 0)], TINY))
+    assert experiments.run_grid("tiny", str(tmp_path), use_ray=True) == 0
+    assert all((tmp_path / "sacd_none_s0" / mode / "test.json").exists() for mode in ("easy", "medium", "hard"))
