@@ -478,11 +478,18 @@ def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
 
 
 def attach_sensitivities(preds: list[Prediction], outs, t: int) -> None:
-    """Gap Jacobians from the ego sensitivities: d|x_j − x_e|/du = −sign(x_j − x_e)·dx_e/du."""
+    """Gap Jacobians from the ego sensitivities: d gap/du = −s·dx_e/du, s the side the object starts on.
+
+    The side is taken at the start, not along the roll-out: where the nominal
+    roll-out drives through an object, the gap must grow by staying behind (or
+    ahead of) it, not by going further through. The certified margins come from
+    the nonlinear re-check, so this only steers the search.
+    """
     jx, ja, jv = (np.asarray(o) for o in outs[3:])
     for c, p in enumerate(preds):
         dx_du = jx[:, c * t:(c + 1) * t]  # (M, T)
-        sign = np.sign(p.traj[:, 0, 1:][1:] - p.traj[0, 0, 1:])  # (N, M) neighbours
+        start_side = np.sign(p.traj[1:, 0, 0] - p.traj[0, 0, 0])  # (N,) neighbours
+        sign = np.repeat(start_side[:, None], dx_du.shape[0], axis=1)
         obstacle_sign = np.sign(p.terminal[-1])
         signs = np.vstack([sign, np.full((1, sign.shape[1]), obstacle_sign)])
         p.jac_gaps = -signs[:, :, None] * dx_du[None, :, :]
