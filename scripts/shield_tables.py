@@ -35,12 +35,12 @@ def safety_table(root: Path) -> str:
     for policy in ("random", "faster"):
         lines += [f"## Policy: {policy}", "",
                   "| shield | mode | collisions | avg speed | success | interventions / decisions | "
-                  "certified | collision types | HDV–HDV collisions |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "certified | collision types | HDV–HDV collisions | code (git) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for shield in SHIELDS:
             path = root / "safety" / f"{policy}_{shield}" / "summary.json"
             if not path.exists():
-                lines.append(f"| {shield} | – | not run | | | | | | |")
+                lines.append(f"| {shield} | – | not run | | | | | | | |")
                 continue
             summary = json.loads(path.read_text())
             for mode in MODES:
@@ -49,7 +49,8 @@ def safety_table(root: Path) -> str:
                 inter = f"{m['interventions']} / {m['decisions']}" if m["decisions"] else "–"
                 cert = str(m["certified"]) if m["decisions"] else "–"
                 lines.append(f"| {shield} | {mode} | {_rate(m)} | {m['avg_speed']:.2f} | {m['success_rate']:.2f} | "
-                             f"{inter} | {cert} | {types or '–'} | {m['hdv_collisions']} |")
+                             f"{inter} | {cert} | {types or '–'} | {m['hdv_collisions']} | "
+                             f"{summary['provenance']['git']} |")
         lines.append("")
     lines += ["Regenerate: `bash scripts/shield_safety.sh && .venv/bin/python scripts/shield_tables.py`", ""]
     return "\n".join(lines)
