@@ -80,12 +80,20 @@ class RoadArrays:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
         self._on_route = {r: np.abs(self.y - route_centre_y(g, self.x, r)) <= reach for r in (UPPER, LOWER, RAMP)}
+        self._neighbours: dict = {}  # positions never change after construction, so the searches keep
+
 
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)
 
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
+        key = (i, route, exclude)
+        if key not in self._neighbours:
+            self._neighbours[key] = self._search(i, route, exclude)
+        return self._neighbours[key]
+
+    def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
         lo, hi = search_window(self.geometry, self.x[i], route)
         on = self._on_route[route] & (self.x >= lo) & (self.x < hi)
         on[i] = False
