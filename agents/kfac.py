@@ -56,9 +56,8 @@ class KFAC:
 
     def precondition(self, layer: nn.Linear, grad: torch.Tensor) -> torch.Tensor:
         """(A ⊗ G + λI)⁻¹ vec(grad) for the layer's [W | b] gradient, returned in matrix form."""
-        A, G = self.A[layer], self.G[layer]
-        ea, qa = torch.linalg.eigh(A)
-        eg, qg = torch.linalg.eigh(G)
+        ea, qa = _eigh(self.A[layer])
+        eg, qg = _eigh(self.G[layer])
         v = qg.T @ grad @ qa
         v = v / (eg[:, None] * ea[None, :] + self.damping)
         return qg @ v @ qa.T
@@ -86,3 +85,19 @@ class KFAC:
     def load_state_dict(self, d: dict) -> None:
         for m, a, g in zip(self.layers, d["A"], d["G"]):
             self.A[m], self.G[m] = a, g
+
+
+def _eigh(factor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigen-decomposition of a Kronecker factor, robust to the near-singular ones training produces.
+
+    In float64 on the symmetrised matrix; if LAPACK still fails to converge (it did once in a
+    hard-mode run), again with a small diagonal jitter. The factors are PSD, so negative
+    round-off eigenvalues are clamped to 0.
+    """
+    m = ((factor + factor.T) / 2).double()
+    try:
+        e, q = torch.linalg.eigh(m)
+    except torch.linalg.LinAlgError:
+        jitter = 1e-6 * float(m.diagonal().abs().mean()) + 1e-12
+        e, q = torch.linalg.eigh(m + jitter * torch.eye(m.shape[0], dtype=m.dtype))
+    return e.clamp_min(0.0).to(factor.dtype), q.to(factor.dtype)
