@@ -186,8 +186,8 @@ def comparison(rows: list[dict]) -> str:
         cells = []
         for k, mode in enumerate(MODES):
             r = ours.get((method, mode))
-            cells.append("–" if r is None else f"{r['collision_rate']:.2f} [{r['collision_lo']:.2f}, "
-                         f"{r['collision_hi']:.2f}] / {r['avg_speed']:.1f}")
+            cells.append("–" if r is None else f"{r['collisions']}/{r['episodes']} = {r['collision_rate']:.3f} "
+                         f"[{r['collision_lo']:.3f}, {r['collision_hi']:.3f}] / {r['avg_speed']:.1f}")
             paper = PAPER.get(method)
             cells.append("–" if paper is None else f"{paper[k][0]:g} / {paper[k][1]:.2f}")
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
