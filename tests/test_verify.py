@@ -88,3 +88,11 @@ def test_unshielded_verify_reports_collisions(tmp_path):
     m = verify_mod.run(cfg, progress=False)["modes"]["hard"]
     assert m["decisions"] == 0 and m["episodes"] == 3
     assert 0 <= m["collision_ci95"][0] <= m["collision_rate"] <= m["collision_ci95"][1] <= 1
+
+
+def test_the_default_policy_is_the_shipped_agent(tmp_path, monkeypatch):
+    assert verify_mod.VerifyConfig().policy == verify_mod.DEFAULT_POLICY == "safe-sacd"
+    assert callable(verify_mod.load_policy("safe-sacd"))  # the checkpoint ships with the package
+    monkeypatch.setitem(verify_mod.SHIPPED_POLICIES, "safe-sacd", tmp_path / "gone.pt")
+    with pytest.raises(ValueError, match="missing from the installation"):
+        verify_mod.load_policy("safe-sacd")
