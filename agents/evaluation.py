@@ -11,25 +11,31 @@ from agents import checkpoint
 TEST_SEED_BASE = 20_000_000  # test episode i uses seed TEST_SEED_BASE + i; training and evaluation seeds lie below
 
 
+def run_episodes(act, env, seeds) -> list[dict]:
+    """One record per episode of `act(obs) -> action` on `env`, reset with each of `seeds`."""
+    per_episode = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        done, ret, speeds, interventions = False, 0.0, [], 0
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            ret += float(reward)
+            speeds.append(float(info["speed"]))
+            interventions += int(info.get("shield", {}).get("intervened", False))
+            done = terminated or truncated
+        per_episode.append({"seed": seed, "return": ret, "length": len(speeds),
+                            "avg_speed": float(np.mean(speeds)), "speed_sum": float(np.sum(speeds)),
+                            "crashed": bool(info["crashed"]), "success": bool(info["success"]),
+                            "interventions": interventions})
+    return per_episode
+
+
 def test_policy(model_path, make_env, episodes: int, seed_base: int = TEST_SEED_BASE) -> dict:
     """Run the checkpoint's greedy policy for `episodes` episodes of `make_env()` and summarise them."""
     policy = checkpoint.load_policy(model_path)
     env = make_env()
     rng = np.random.default_rng(0)
-    per_episode = []
-    for i in range(episodes):
-        obs, _ = env.reset(seed=seed_base + i)
-        done, ret, speeds, interventions = False, 0.0, [], 0
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(policy(env, rng, obs))
-            ret += float(reward)
-            speeds.append(float(info["speed"]))
-            interventions += int(info.get("shield", {}).get("intervened", False))
-            done = terminated or truncated
-        per_episode.append({"seed": seed_base + i, "return": ret, "length": len(speeds),
-                            "avg_speed": float(np.mean(speeds)), "speed_sum": float(np.sum(speeds)),
-                            "crashed": bool(info["crashed"]), "success": bool(info["success"]),
-                            "interventions": interventions})
+    per_episode = run_episodes(lambda obs: policy(env, rng, obs), env, range(seed_base, seed_base + episodes))
     env.close()
     return summarise(per_episode)
 

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from shieldopt.io import atomic_write_bytes, atomic_write_text
-from shieldopt.stats import wilson_interval
+
+from agents.evaluation import summarise
 
 MODES = ("easy", "medium", "hard")
 ALGO_NAMES = {"sacd": "SAC-Discrete", "ppo": "PPO", "a2c": "A2C", "acktr": "ACKTR"}
@@ -70,21 +71,14 @@ def train_rows(stage: Path) -> list[dict]:
 
 def row(method: Method, mode: str, stages: list[Path]) -> dict:
     episodes = [e for s in stages for e in json.loads((s / "test.json").read_text())["test"]["per_episode"]]
-    n = len(episodes)
-    crashes = sum(e["crashed"] for e in episodes)
-    successes = sum(e["success"] for e in episodes)
-    steps = sum(e["length"] for e in episodes)
-    speeds = np.array([e["avg_speed"] for e in episodes])
-    returns = np.array([e["return"] for e in episodes])
+    t = summarise(episodes)
     train = [r for s in stages for r in train_rows(s) if r["kind"] == "train"]
-    c_lo, c_hi = wilson_interval(crashes, n)
-    s_lo, s_hi = wilson_interval(successes, n)
-    return {"method": method.label, "mode": mode, "seeds": len(stages), "episodes": n, "collisions": crashes,
-            "collision_rate": crashes / n, "collision_lo": c_lo, "collision_hi": c_hi,
-            "avg_speed": sum(e["speed_sum"] for e in episodes) / steps, "speed_sd": float(speeds.std(ddof=1)),
-            "return": float(returns.mean()), "return_sd": float(returns.std(ddof=1)),
-            "success_rate": successes / n, "success_lo": s_lo, "success_hi": s_hi,
-            "intervention_rate": sum(e["interventions"] for e in episodes) / steps,
+    return {"method": method.label, "mode": mode, "seeds": len(stages), "episodes": t["episodes"],
+            "collisions": t["collisions"], "collision_rate": t["collision_rate"],
+            "collision_lo": t["collision_ci95"][0], "collision_hi": t["collision_ci95"][1],
+            "avg_speed": t["avg_speed"], "speed_sd": t["speed_sd"], "return": t["return"], "return_sd": t["return_sd"],
+            "success_rate": t["success_rate"], "success_lo": t["success_ci95"][0], "success_hi": t["success_ci95"][1],
+            "intervention_rate": t["intervention_rate"],
             "train_episodes": len(train), "train_collisions": int(sum(float(r["collision_rate"]) for r in train)),
             "train_steps": sum(int(r["length"]) for r in train)}
 
@@ -197,17 +191,18 @@ def comparison(rows: list[dict]) -> str:
 def write_report(root: Path, out: Path) -> list[Path]:
     stages = load_stages(root)
     written = []
-    every = []
+    every: dict[tuple[str, str], dict] = {}  # rows of both tables, each (method, mode) once
     for name, methods, title in (("table3", TABLE3, "Table III: Safe SACD by shield and horizon T_n"),
                                  ("table4", TABLE4, "Table IV: by method")):
         rows = table(methods, stages)
-        every += [r for r in rows if (r["method"], r["mode"]) not in {(e["method"], e["mode"]) for e in every}]
+        for r in rows:
+            every.setdefault((r["method"], r["mode"]), r)
         for ext, text in (("csv", to_csv(rows)), ("md", to_markdown(rows, title))):
             path = out / "tables" / f"{name}.{ext}"
             atomic_write_text(path, text)
             written.append(path)
     path = out / "tables" / "paper_comparison.md"
-    atomic_write_text(path, comparison(every))
+    atomic_write_text(path, comparison(list(every.values())))
     written.append(path)
     for name, methods, title in (("curves_by_horizon", TABLE3, "Safe SACD by shield and T_n (evaluation every 50 episodes)"),
                                  ("curves_by_method", TABLE4[:5], "By method (evaluation every 50 episodes)")):

@@ -31,6 +31,7 @@ from shieldopt.wrapper import ShieldWrapper
 
 from agents import checkpoint
 from agents.acktr import ACKTR, ACKTRConfig
+from agents.evaluation import run_episodes
 from agents.sacd import SACD, ReplayBuffer, SACDConfig
 
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
@@ -79,22 +80,14 @@ def make(cfg: TrainConfig):
 def evaluate(act, cfg: TrainConfig, n: int, seed_base: int = 10_000_000) -> dict:
     """The deterministic policy `act(obs) -> action` on fixed seeds: return, speed, collision and success."""
     env = make(cfg)
-    returns, speeds, crashes, successes, interventions = [], [], 0, 0, 0
-    for i in range(n):
-        obs, _ = env.reset(seed=seed_base + i)
-        done, total = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
-            total += reward
-            speeds.append(info["speed"])
-            interventions += int(info.get("shield", {}).get("intervened", False))
-            done = terminated or truncated
-        returns.append(total)
-        crashes += int(info["crashed"])
-        successes += int(info["success"])
+    episodes = run_episodes(act, env, range(seed_base, seed_base + n))
     env.close()
-    return {"episodes": n, "return": float(np.mean(returns)), "avg_speed": float(np.mean(speeds)),
-            "collision_rate": crashes / n, "success_rate": successes / n, "interventions": interventions}
+    steps = sum(e["length"] for e in episodes)
+    return {"episodes": n, "return": float(np.mean([e["return"] for e in episodes])),
+            "avg_speed": sum(e["speed_sum"] for e in episodes) / steps,
+            "collision_rate": sum(e["crashed"] for e in episodes) / n,
+            "success_rate": sum(e["success"] for e in episodes) / n,
+            "interventions": sum(e["interventions"] for e in episodes)}
 
 
 def _policy_payload(model: SACD, cfg: TrainConfig, obs_dim: int) -> dict:
@@ -141,6 +134,22 @@ class EpisodeLog:
         self.rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **result})
 
 
+def _start(cfg: TrainConfig, ckpt_path: Path, resume: bool, model, restore) -> tuple[int, int, list[dict]]:
+    """Resume from `ckpt_path` (restore(state) reloads what only this algo keeps), or start from
+    `cfg.init_from`'s weights, or fresh; write config.json. Returns (step, episode, rows)."""
+    if resume and ckpt_path.exists():
+        state = checkpoint.load(ckpt_path)
+        model.load_state_dict(state["model"])
+        restore(state)
+        step, episode, rows = state["step"], state["episode"], state["rows"]
+    else:
+        step, episode, rows = 0, 0, []
+        if cfg.init_from:
+            model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
+    atomic_write_json(Path(cfg.out) / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
+    return step, episode, rows
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
     if cfg.algo in SB3_ALGOS:
         return train_sb3(cfg, resume, progress)
@@ -154,21 +163,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
     model = SACD(obs_dim, env.action_space.n, cfg.sacd)
     buffer = ReplayBuffer(cfg.sacd.buffer_size, obs_dim)
     rng = np.random.default_rng(cfg.seed)
-    step = episode = 0
-    rows: list[dict] = []
     ckpt_path = out / "checkpoint.pt"
-    if resume and ckpt_path.exists():
-        state = checkpoint.load(ckpt_path)
-        model.load_state_dict(state["model"])
+
+    def restore(state: dict) -> None:
         for name in ("q_opt", "pi_opt", "alpha_opt"):
             getattr(model, name).load_state_dict(state[name])
         buffer.load_state_dict(state["buffer"])
         rng.bit_generator.state = state["rng"]
         torch.set_rng_state(state["torch_rng"])
-        step, episode, rows = state["step"], state["episode"], state["rows"]
-    elif cfg.init_from:
-        model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
-    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
+
+    step, episode, rows = _start(cfg, ckpt_path, resume, model, restore)
 
     def save_checkpoint() -> None:
         checkpoint.save(ckpt_path, {
@@ -301,19 +305,14 @@ def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     model = ACKTR(obs_dim, env.action_space.n, cfg.acktr)
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    step = episode = 0
-    rows: list[dict] = []
     ckpt_path = out / "checkpoint.pt"
-    if resume and ckpt_path.exists():
-        state = checkpoint.load(ckpt_path)
-        model.load_state_dict(state["model"])
+
+    def restore(state: dict) -> None:
         model.kfac.load_state_dict(state["kfac"])
         rng.bit_generator.state = state["rng"]
         gen.set_state(state["torch_gen"])
-        step, episode, rows = state["step"], state["episode"], state["rows"]
-    elif cfg.init_from:
-        model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
-    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
+
+    step, episode, rows = _start(cfg, ckpt_path, resume, model, restore)
 
     def save_checkpoint() -> None:
         checkpoint.save(ckpt_path, {**_policy_payload(model, cfg, obs_dim), "kfac": model.kfac.state_dict(),
