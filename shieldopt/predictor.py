@@ -86,13 +86,15 @@ def unmodelled_gaps(pred: Prediction, envelope) -> np.ndarray:
 class Predictor:
     """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
 
-    def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0) -> None:
+    def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0,
+                 bound_unmodelled: bool = True) -> None:
         """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins."""
         if horizon < 1 or n_neighbours < 0:
             raise ValueError(f"horizon must be >= 1 and n_neighbours >= 0, got {horizon}, {n_neighbours}")
         self.horizon = horizon
         self.n_neighbours = n_neighbours
         self.ego_braking = ego_braking
+        self.bound_unmodelled = bound_unmodelled  # whether snapshots bound the unmodelled vehicles
         self._env_key = None
 
     def bind(self, env) -> None:
@@ -179,7 +181,8 @@ class Predictor:
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, cut_in_params,
-                        [j for j, *_ in cut_ins], self.unmodelled_envelope(base, neighbours, lanes))
+                        [j for j, *_ in cut_ins],
+                        self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None)
 
     def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
         """MOBIL decisions that another candidate's ego target speed would change.

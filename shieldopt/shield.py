@@ -120,7 +120,9 @@ class Shield:
             raise ValueError(f"unknown shield kind {kind!r}; expected one of {list(KINDS)}")
         self.kind = kind
         self.settings = ShieldSettings.create(horizon=horizon, **settings)
-        self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min)
+        # The paper's heuristic shield looks at the modelled vehicles alone.
+        self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min,
+                                   bound_unmodelled=kind == "optimisation")
         self._qps: dict[int, MarginQP] | None = None
         self.steps = 0
 
@@ -173,11 +175,8 @@ class Shield:
             overlap = overlap | b_overlap
         masked = np.where(overlap, gaps, np.inf)
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
-        # The paper's heuristic shield looks at the modelled vehicles alone.
-        envelope = np.full(gaps.shape[1], np.inf)
-        if self.kind == "optimisation" and pred.unmodelled_gap is not None:
-            envelope = pred.unmodelled_gap
-        if self.kind == "optimisation" and pred.cut_in is not None and pred.cut_in.unmodelled_gap is not None:
+        envelope = pred.unmodelled_gap if pred.unmodelled_gap is not None else np.full(gaps.shape[1], np.inf)
+        if pred.cut_in is not None and pred.cut_in.unmodelled_gap is not None:
             envelope = np.minimum(envelope, pred.cut_in.unmodelled_gap)
         masked = np.vstack([masked, envelope])
         flat = int(np.argmin(masked))
