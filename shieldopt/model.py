@@ -56,7 +56,7 @@ UPPER, LOWER, RAMP = 0, 1, 2
 
 # Parameters of each neighbour, in this order.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
-                    "present", "crashed")
+                    "present", "crashed", "origin_standstill")
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
@@ -216,12 +216,15 @@ def _extents(length, width, heading):
     return length / 2 * c + width / 2 * s, length / 2 * s + width / 2 * c
 
 
-def _idm(me, v0, leader_d, leader_v_along, has_leader):
-    """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any."""
+def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_WANTED):
+    """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any.
+
+    `standstill` replaces DISTANCE_WANTED (MergeHDV's shorter distance on the lane it merges off).
+    """
     v = me[3]
     free = IDM_COMFORT_ACC_MAX * (1 - (ca.fmax(v, 0) / ca.fabs(_not_zero(v0))) ** IDM_DELTA)
     ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
-    d_star = IDM_DISTANCE_WANTED + v * IDM_TIME_WANTED + v * (v - leader_v_along) / (2 * math.sqrt(ab))
+    d_star = standstill + v * IDM_TIME_WANTED + v * (v - leader_v_along) / (2 * math.sqrt(ab))
     braking = IDM_COMFORT_ACC_MAX * (d_star / _not_zero(leader_d)) ** 2
     return free - ca.if_else(has_leader, braking, 0.0)
 
@@ -249,7 +252,7 @@ def _external_step(slot, state, t, g: Geometry, dt: float):
     me = (x, 0.0, 0.0, v)
     acc = _clip(_idm(me, ca.fmin(v0, g.speed_limit), lead_x0 + lead_v * t - x, lead_v, has_leader > 0.5),
                 -IDM_ACC_MAX, IDM_ACC_MAX)
-    return x + v * dt, v + acc * dt
+    return x + v * dt, ca.fmax(v + acc * dt, 0.0)
 
 
 def _leader(g, me, candidates, route):
@@ -322,17 +325,21 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
             slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
                           for slot, ext in zip(slots[i], externals[i])]
             v0 = ca.fmin(q["target_speed"], g.speed_limit)
-            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]], target))
+            origin_leader = _leader(g, me, [ego_cand, slot_cands[0]], q["origin_route"])
+            acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
+            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]], q["target_route"]))
             # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
-            # also brakes for the origin lane's leader.
+            # also brakes for the origin lane's leader, at its own standstill distance there.
             own = _lane_distances(g, me)
-            nearer_target = _pick(target, *own) <= _pick(q["origin_route"], *own)
-            acc_origin = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[0]], q["origin_route"]))
-            acc = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
+            nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
+            acc_origin = _idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
+            acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
+            acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
             acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
             delta = _steering(g, *me, target)
             crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
-            new_states.append(_bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt))
+            x, y, psi, v = _bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt)
+            new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
         states = new_states
         externals = [[_external_step(slot, ext, m * dt, g, dt) for slot, ext in zip(slots[i], externals[i])]
                      for i in range(n)]

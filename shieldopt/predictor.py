@@ -14,9 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, NEIGHBOUR_PARAMS, VEHICLE_LENGTH, VEHICLE_WIDTH, Geometry, ModelSpec, Prediction,
-                             attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, VEHICLE_LENGTH, VEHICLE_WIDTH,
+                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
 from shieldopt.snapshot import RoadArrays, lane_change_conflict, possible_cut_in, predicted_target_lane
+from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
@@ -237,7 +238,8 @@ class Predictor:
         """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego)."""
         n, n_nb, n_slot = self.n_neighbours, len(NEIGHBOUR_PARAMS), slot_size(self.n_neighbours)
         origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
-        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed))
+        standstill = v.origin_standstill_distance() if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
+        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill)
         for r, route in enumerate((origin, target)):
             front, _ = arrays.neighbours(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]

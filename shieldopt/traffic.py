@@ -1,19 +1,34 @@
 """Human-driven vehicles (IDM/MOBIL) and the spawning of every vehicle.
 
 HDVs use highway-env's `IDMVehicle` parameters unchanged (see `HDV_PARAMETERS`).
-One faithful change: a ramp vehicle that has come to a stop at the end of the
-merge lane keeps evaluating MOBIL. Stock highway-env never lets a vehicle below
-1 m/s change lanes, so such a vehicle waited forever and the queue behind it
-piled up (SPEC §1, known HDV artefacts).
+Three changes, all aimed at the merge-lane queue (SPEC §1, known HDV artefacts):
+
+* A ramp vehicle that has come to a stop at the end of the merge lane keeps
+  evaluating MOBIL. Stock highway-env never lets a vehicle below 1 m/s change
+  lanes, so such a vehicle waited forever and the queue behind it piled up.
+* While it changes lanes off the merge lane, a vehicle keeps only
+  `MERGE_STANDSTILL_DISTANCE` (not IDM's 10 m, centre to centre) to the car or
+  obstacle ahead of it on the merge lane. With the full distance, a car that
+  stopped behind the queue or the obstacle to retry the merge had no room to
+  creep forward, and a car at 0 m/s cannot move sideways: the queue stood still
+  across the merge lane until the episode ran out.
+* HDVs never reverse. IDM brakes below zero speed, and highway-env's heading
+  controller steers the wrong way in reverse, so stopped cars turned away
+  from their target lane.
+
+The motion model (`shieldopt.model`) mirrors all three.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 
 from shieldopt import scenario
+
+MERGE_STANDSTILL_DISTANCE = MDPVehicle.LENGTH + 1.0  # [m] centre to centre: a 1 m bumper gap
 
 
 class MergeHDV(IDMVehicle):
@@ -31,6 +46,34 @@ class MergeHDV(IDMVehicle):
             left = (*scenario.MERGE_LANE[:2], scenario.MERGE_LANE[2] - 1)
             if self.mobil(left):
                 self.target_lane_index = left
+
+    def origin_standstill_distance(self) -> float:
+        """IDM's standstill distance to the leader on the lane this vehicle is changing out of."""
+        if self.retry_stopped_merge and self.lane_index == scenario.MERGE_LANE:
+            return MERGE_STANDSTILL_DISTANCE
+        return self.DISTANCE_WANTED
+
+    def act(self, action=None) -> None:
+        super().act(action)
+        if self.crashed or self.lane_index == self.target_lane_index:
+            return
+        # IDMVehicle.act took the minimum of IDM on both lanes; redo it with this vehicle's
+        # standstill distance on the origin lane.
+        front, _ = self.road.neighbour_vehicles(self, self.lane_index)
+        origin = self.acceleration(self, front)
+        if front is not None:
+            d = utils.not_zero(self.lane_distance_to(front))
+            full = self.desired_gap(self, front)
+            short = full - self.DISTANCE_WANTED + self.origin_standstill_distance()
+            origin += self.COMFORT_ACC_MAX * ((full / d) ** 2 - (short / d) ** 2)
+        front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
+        target = self.acceleration(self, front, rear)
+        self.action["acceleration"] = float(np.clip(min(origin, target), -self.ACC_MAX, self.ACC_MAX))
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0:
+            self.speed = 0.0
 
 
 class MergeEgo(MDPVehicle):

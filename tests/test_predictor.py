@@ -4,11 +4,15 @@ import numpy as np
 import pytest
 
 import shieldopt
+from shieldopt import scenario
 from shieldopt.fidelity import collect, table
 from shieldopt.model import Geometry
 from shieldopt.predictor import Predictor, StateError
+from shieldopt.recheck import simulate_plan
 from shieldopt.snapshot import RoadArrays
 from shieldopt.traffic import MergeHDV
+
+from conftest import move_ego, place
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +87,24 @@ def test_neighbour_search_and_mobil_match_highway_env():
         if terminated or truncated:
             env.reset()
     assert checked > 500
+
+
+def test_prediction_follows_a_car_creeping_off_the_merge_lane(empty_env):
+    # MergeHDV's shorter standstill distance on the lane it merges off is in the model:
+    # a car stopped 10 m behind the obstacle is predicted as it creeps into its lane change.
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 100.0, 25.0)  # in sight, driving away on the lane the car merges into
+    car = place(env, scenario.MERGE_LANE, 70.0, 0.0, target_speed=25.0)
+    for _ in range(3):  # it starts its lane change
+        env.step(1)
+    assert car.target_lane_index != car.lane_index
+    predictor = Predictor(7)
+    snap = predictor.snapshot(env)
+    pred = predictor.predict(snap, [1])[0]
+    row, i = snap.neighbours.index(car) + 1, env.unwrapped.road.vehicles.index(car)
+    for m, road, _ in simulate_plan(env, 1, None, 7):
+        assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
+    assert abs(road.vehicles[i].position[1] - car.position[1]) > 0.5  # it did move sideways
 
 
 def test_nan_in_the_state_is_a_clear_error():

@@ -281,6 +281,22 @@ def test_a_stopped_ramp_vehicle_retries_the_merge(empty_env):
     assert stuck.target_lane_index == ("b", "c", 1) or stuck.lane_index[2] != 2
 
 
+def test_a_queue_stopped_behind_the_obstacle_clears_off_the_merge_lane(empty_env):
+    # The livelock this guards against: cars stopped 10 m (IDM's standstill distance) behind the
+    # obstacle and behind each other had no room to creep into the lane change, reversed, and
+    # stood turned across the merge lane until the episode ran out.
+    env = empty_env
+    move_ego(env, ("a", "b", 0), 0.0, 25.0)
+    queue = [place(env, scenario.MERGE_LANE, s, 0.0, target_speed=25.0) for s in (70.0, 60.0, 50.0)]
+    lowest_speed = np.inf
+    for _ in range(100):
+        env.step(1)
+        lowest_speed = min(lowest_speed, *(v.speed for v in queue))
+    assert lowest_speed >= 0.0  # HDVs stop, never reverse
+    assert all(v.lane_index != scenario.MERGE_LANE for v in queue)
+    assert env.unwrapped.hdv_collisions() == 0
+
+
 def test_observation_sees_current_and_adjacent_lanes_only(empty_env):
     env = empty_env
     move_ego(env, ("a", "b", 0), 100.0, 25.0)
