@@ -80,17 +80,18 @@ def main(argv=None) -> int:
     decisions = 0
     for mode in args.modes.split(","):
         shield = Shield("optimisation", 7)
-        found = []
+        found, episode_seed = [], [None]
 
-        def on_decision(env, decision, found=found, shield=shield):
+        def on_decision(env, decision, found=found, shield=shield, episode_seed=episode_seed):
             cert = decision.certificate.to_dict()
             if cert["certified"] and recheck(env, cert, shield.settings.lateral_margin).violated:
-                found.append(classify(env, shield, cert))
+                found.append({"seed": episode_seed[0], "step": cert["step"], **classify(env, shield, cert)})
 
         env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=on_decision)
         for episode in range(args.episodes):
             seed = args.seed * 1_000_000 + 100_000 * list(shieldopt.MODES).index(mode) + episode
             rng = np.random.default_rng(seed)
+            episode_seed[0] = seed
             obs, _ = env.reset(seed=seed)
             done = False
             while not done:

@@ -21,7 +21,7 @@ class CandidateResult:
     nominal_margin: float  # minimum gap with u = 0 [m], capped at t_cap
     margin: float  # re-checked minimum gap with the certified correction [m]
     terminal_ok: bool  # the terminal safe-stop condition holds in the re-check
-    status: str  # "nominal" (no QP needed), "heuristic", or OSQP's status of the best solve
+    status: str  # "nominal" (no QP needed), "heuristic", "braking plan", or OSQP's status of the best solve
     optimised_t: float | None = None  # t* of the QP [m]
     iterations: int = 0  # OSQP iterations, summed over the SQP iterations
     solve_ms: float = 0.0  # OSQP time, summed [ms]

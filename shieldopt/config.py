@@ -116,7 +116,8 @@ SETTINGS: dict[str, Setting] = {
                                 "true or false"),
     "connected_leaders": Setting(True, "IDM sees leaders on the connected lane segment", _is_bool,
                                  "true or false"),
-    "retry_stopped_merge": Setting(True, "a ramp HDV stopped at the merge-lane end retries MOBIL",
+    "retry_stopped_merge": Setting(True, "a ramp HDV stopped at the merge-lane end retries MOBIL, and "
+                                   "keeps a 1 m bumper gap ahead while it merges off the merge lane",
                                    _is_bool, "true or false"),
     # Rendering, passed through to highway-env's viewer.
     "screen_width": Setting(900, "render width [px]", _integer(16), "an integer >= 16"),

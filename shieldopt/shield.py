@@ -241,6 +241,9 @@ class Shield:
             return results[0], results
         results += self._solve(snap, [a for a in ACTIONS if a != proposed])
         chosen = _best(results, order, s.tie_tolerance, certified_only=True)
+        if chosen is None:  # last resort before the fallback: brake throughout
+            self._try_braking(snap, results)
+            chosen = _best(results, order, s.tie_tolerance, certified_only=True)
         if chosen is None:  # fallback: latest predicted collision, then largest gap
             chosen = _best(results, order, s.tie_tolerance, certified_only=False)
         return chosen, results
@@ -316,6 +319,35 @@ class Shield:
             if not live:
                 break
         return results
+
+    def _try_braking(self, snap, results: list[CandidateResult]) -> None:
+        """Certify, where the SQP did not, the plan that brakes at a_min at the start of every step.
+
+        The ε-penalty keeps the QP away from large corrections, but a stopped ego can hold
+        still only with u ≈ −KP_A·v_target (about −17 m/s²). The plan is the correction that
+        takes the speed controller's output to a_min, refined on its own roll-out.
+        """
+        s = self.settings
+        cols = [c for c, r in enumerate(results) if not r.certified]
+        if not cols:
+            return
+        starts = slice(0, None, self.predictor.spec.steps_per_action)
+        actions = [results[c].action for c in cols]
+        u = np.zeros((s.horizon, len(cols)))
+        plans = self.predictor.predict(snap, actions, u)
+        for _ in range(3):  # a fixed point: the controller's output depends on the speeds the plan leads to
+            for j, p in enumerate(plans):
+                controller = p.a_ego[starts] - u[:, j]  # a_ego = controller output + correction
+                u[:, j] = s.a_min - controller
+            plans = self.predictor.predict(snap, actions, u)
+        for j, (c, plan) in enumerate(zip(cols, plans)):
+            check = self.assess(plan)
+            if check.certifies(s.d_min):
+                r = results[c]
+                r.certified, r.status = True, "braking plan"
+                r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
+                r.first_violation_step = None
+                r.correction = [float(x) for x in u[:, j]]
 
     # --------------------------------------------------------------- decision
     def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start) -> Decision:

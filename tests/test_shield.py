@@ -9,6 +9,7 @@ import pytest
 import shieldopt
 from shieldopt import scenario
 from shieldopt.qp import MarginQP
+from shieldopt.recheck import recheck
 from shieldopt.shield import Shield
 from shieldopt.wrapper import ShieldWrapper
 
@@ -62,6 +63,27 @@ def test_fallback_brakes_when_the_solver_fails(empty_env):
     assert decision.braking == shield.settings.a_min
     assert all(c.status != "solved" for c in cert.candidates if c.status != "not solved")
     assert "no candidate is certified" in cert.reason
+
+
+def test_a_stopped_ego_is_certified_holding_still(empty_env):
+    # Stopped 3.5 m behind the obstacle, a stopped car beside it: every action's nominal roll-out
+    # drives into something, and holding still needs u = a_min - KP_A·v_target, far beyond what the
+    # ε-penalised QP asks for. The braking plan certifies it, and the re-check agrees.
+    ego = move_ego(empty_env, scenario.MERGE_LANE, 73.0, 0.0)
+    ego.speed_index = 0  # the lowest target speed: SLOWER changes nothing
+    ego.target_speed = ego.index_to_speed(0)
+    place(empty_env, ("b", "c", 1), 73.0, 0.0, enable_lane_change=False, target_speed=0.0)
+    shield = Shield("optimisation")
+    decision = shield.certify_action(empty_env, IDLE)
+    cert = decision.certificate
+    executed = next(c for c in cert.candidates if c.action == decision.action)
+    assert cert.certified and executed.status == "braking plan" and decision.braking is None
+    assert decision.correction == pytest.approx(shield.settings.a_min - ego.KP_A * ego.target_speed)
+    assert not recheck(empty_env, cert.to_dict(), shield.settings.lateral_margin).violated
+    shield_env = ShieldWrapper(empty_env, shield)
+    for _ in range(5):
+        shield_env.step(IDLE)
+    assert ego.speed == 0.0 and not ego.crashed
 
 
 def test_nan_in_the_state_gives_the_fallback_not_a_crash(empty_env):
