@@ -26,6 +26,7 @@ import numpy as np
 
 import shieldopt
 from shieldopt.io import atomic_write_json
+from shieldopt.model import Geometry
 from shieldopt.provenance import provenance
 from shieldopt.recheck import _gap, recheck, simulate_plan
 from shieldopt.shield import Shield
@@ -39,7 +40,8 @@ def classify(env, shield: Shield, cert: dict) -> dict:
     modelled = {id(v) for v in snap.neighbours if v is not None}
     if snap.obstacle is not None:
         modelled.add(id(snap.obstacle))
-    start = {id(v): (tuple(v.lane_index), tuple(v.target_lane_index)) for v in base.road.vehicles}
+    # Lanes as routes: follow_road's switch to the next segment of the same route is no lane change.
+    start = {id(v): (Geometry.route_of(v.lane_index), Geometry.route_of(v.target_lane_index)) for v in base.road.vehicles}
     lateral = shield.settings.lateral_margin - 0.25
     worst = (np.inf, None, None, None)
     for k, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
@@ -56,10 +58,11 @@ def classify(env, shield: Shield, cert: dict) -> dict:
         cause = "unmodelled"
     else:
         lanes_then = start.get(id(orig))
-        lanes_now = (tuple(o.lane_index), tuple(o.target_lane_index)) if hasattr(o, "target_lane_index") else lanes_then
+        lanes_now = ((Geometry.route_of(o.lane_index), Geometry.route_of(o.target_lane_index))
+                     if hasattr(o, "target_lane_index") else lanes_then)
         if lanes_then is not None and lanes_now[1] != lanes_then[1]:
             cause = "lane_change"
-        elif tuple(ego.target_lane_index) != start[id(base.vehicle)][1] and cert["executed"] not in (0, 2):
+        elif Geometry.route_of(ego.target_lane_index) != start[id(base.vehicle)][1] and cert["executed"] not in (0, 2):
             cause = "ego_lateral"
         else:
             cause = "longitudinal"

@@ -10,10 +10,14 @@ models term by term:
 * the ego: `ControlledVehicle.speed_control` towards its target speed, plus a
   correction u_k per policy step (the shield's decision variable);
 * the neighbours: IDM (`IDMVehicle.acceleration`) with respect to their
-  nearest leader on their lane among the ego, the other neighbours and the
-  obstacle, searched on the lane segments that `MergeRoad.neighbour_vehicles`
-  searches; while changing lanes, the minimum over both lanes. Their MOBIL
-  decision is evaluated once, at the start of the horizon, and held.
+  nearest leader on their lane among the ego, the other neighbours, the
+  obstacle and the unmodelled leader found at the start, searched where each
+  one is at every step, on the lane segments that `MergeRoad.neighbour_vehicles`
+  searches; while changing lanes, the minimum over both lanes (with
+  `MergeHDV`'s shorter standstill distance on the merge lane). Their MOBIL
+  decision is evaluated once, at the start of the horizon, and held; the
+  decisions that could still go the other way form one alternative branch
+  (`Snapshot.cut_in_params`). Like highway-env's `MergeHDV`, they never reverse.
 
 The roll-out is built once per (geometry, horizon, N) as a `casadi.Function`,
 mapped over the candidate actions, and differentiated with respect to u.
@@ -324,10 +328,15 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
             ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along, ca.SX(0.0))
             slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
                           for slot, ext in zip(slots[i], externals[i])]
+            # The other modelled vehicles and the obstacle are leader candidates too, found where they
+            # are at each step: a car that merges into a lane during the horizon becomes a leader there.
+            others = [(o[0], o[1], nb[j]["present"], o[3] * ca.cos(o[2] - me[2]), ca.SX(0.0))
+                      for j, o in enumerate(states[1:]) if j != i]
+            others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0)))
             v0 = ca.fmin(q["target_speed"], g.speed_limit)
-            origin_leader = _leader(g, me, [ego_cand, slot_cands[0]], q["origin_route"])
+            origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
             acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
-            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]], q["target_route"]))
+            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
             # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
             # also brakes for the origin lane's leader, at its own standstill distance there.
             own = _lane_distances(g, me)

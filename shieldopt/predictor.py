@@ -14,8 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, VEHICLE_LENGTH, VEHICLE_WIDTH,
-                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size, slot_size, split_rollouts)
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
+                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
+                             slot_size, split_rollouts)
 from shieldopt.snapshot import RoadArrays, lane_change_conflict, possible_cut_in, predicted_target_lane
 from shieldopt.traffic import MergeHDV
 
@@ -37,8 +38,10 @@ class Snapshot:
     obstacle: object | None
     ego_targets: dict[int, tuple[float, int, tuple]]  # action -> (target speed, route, target lane)
     digest: str  # hash of the inputs, for certificates
-    cut_in_params: np.ndarray | None = None  # the same, with every possible cut-in made (None if none)
-    cut_ins: list = None  # indices of the neighbours that might cut in
+    # The same, with every possible cut-in made and every lane change still to be decided undone
+    # (None if there is neither): the branch whose gaps count where they are worse.
+    cut_in_params: np.ndarray | None = None
+    cut_ins: list = None  # indices of the neighbours that the branch changes
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
     # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
     unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -164,6 +167,9 @@ class Predictor:
                 cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
             if id(v) in alternatives and (cut_in is None or alternatives[id(v)][1] < cut_in[1]):
                 cut_in = alternatives[id(v)]  # the earlier change is the one to fear
+            if (cut_in is None and 0 < switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
+                    and Geometry.route_of(v.lane_index) in ego_routes):
+                cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
             if cut_in is not None:
                 cut_ins.append((j, base_p, v, i, cut_in))
         if obstacle is not None:
@@ -238,7 +244,9 @@ class Predictor:
         """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego)."""
         n, n_nb, n_slot = self.n_neighbours, len(NEIGHBOUR_PARAMS), slot_size(self.n_neighbours)
         origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
-        standstill = v.origin_standstill_distance() if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
+        # A change off the ramp route is a change off the merge lane, even if the car is not on it yet.
+        changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else v.lane_index
+        standstill = v.standstill_changing_off(changing_off) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
         block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill)
         for r, route in enumerate((origin, target)):
             front, _ = arrays.neighbours(i, route, exclude=(ego_i,))

@@ -110,6 +110,21 @@ class RoadArrays:
             rear = int(idx[np.argmax(self.x[idx])])
         return front, rear
 
+    def follower_braking_at(self, i: int, route: int, t: float) -> float:
+        """IDM acceleration of i's follower on `route`, i ahead of it, with everyone at constant speed for t s."""
+        x = self.x + self.speed * np.cos(self.heading) * t
+        lo, hi = search_window(self.geometry, x[i], route)
+        behind = self._on_route[route] & (x >= lo) & (x < x[i])
+        behind[i] = False
+        if not behind.any():
+            return 0.0
+        idx = np.flatnonzero(behind)
+        rear = int(idx[np.argmax(x[idx])])
+        if not self.is_vehicle[rear]:
+            return 0.0
+        v_front = self.speed[i] * math.cos(self.heading[i] - self.heading[rear])
+        return self.idm_of(self.speed[rear], self.target_speed[rear], x[i] - x[rear], v_front)
+
     def idm(self, i: int | None, front: int | None) -> float:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
         if i is None or not self.is_vehicle[i]:
@@ -177,28 +192,56 @@ def lane_change_conflict(vehicle, target, objects, targets: dict, within: float)
     return False
 
 
+def lane_at(vehicle, network, t: float):
+    """The lane a vehicle will be on t seconds on, at constant speed, and its position there.
+
+    Within a horizon, only the ramp's converging segment leads onto a lane that
+    has a side lane (the merge lane); on every other lane the vehicle stays.
+    """
+    if tuple(vehicle.lane_index) != scenario.RAMP_CONVERGING:
+        return vehicle.lane_index, vehicle.position
+    lane = network.get_lane(vehicle.lane_index)
+    s = lane.local_coordinates(vehicle.position)[0] + vehicle.speed * t
+    if s < lane.length:
+        return vehicle.lane_index, vehicle.position
+    return scenario.MERGE_LANE, network.get_lane(scenario.MERGE_LANE).position(s - lane.length, 0.0)
+
+
+def first_decision(vehicle, network, dt: float, n_steps: int):
+    """The first MOBIL firing in the horizon with a side lane to decide on: (step, lane, position), or None.
+
+    The timer fires whether or not there is a side lane, so a ramp vehicle's first
+    real decision is the first firing after it has entered the merge lane.
+    """
+    for fire in mobil_firings(vehicle, dt, n_steps):
+        lane_index, position = lane_at(vehicle, network, fire * dt)
+        if network.side_lanes(lane_index):
+            return fire, lane_index, position
+    return None
+
+
 def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int):
     """The target lane a neighbour holds over the horizon, and the step from which it holds it.
 
     A lane change under way is kept from step 0. Otherwise MOBIL is evaluated
-    on the current state, as `change_lane_policy` would when its timer next
-    fires; if that is within the horizon and MOBIL recommends a side lane, the
-    change starts at that step.
+    on the current state, as `change_lane_policy` would at its first firing that
+    has a side lane to decide on; if that is within the horizon and MOBIL
+    recommends a side lane, the change starts at that step.
     """
     if vehicle.lane_index != vehicle.target_lane_index or not isinstance(vehicle, IDMVehicle):
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
-    firings = mobil_firings(vehicle, dt, n_steps)
-    if not firings:
+    decision = first_decision(vehicle, network, dt, n_steps)
+    if decision is None:
         return vehicle.lane_index, n_steps
-    fire = firings[0]
-    own_route = Geometry.route_of(vehicle.lane_index)
+    fire, lane_then, position = decision
+    own_route = Geometry.route_of(lane_then)
     target = vehicle.lane_index
-    stopped_on_merge_lane = (tuple(vehicle.lane_index) == scenario.MERGE_LANE
+    stopped_on_merge_lane = (tuple(lane_then) == scenario.MERGE_LANE
                              and getattr(vehicle, "retry_stopped_merge", False))
-    for lane_index in network.side_lanes(vehicle.lane_index):
-        if not network.get_lane(lane_index).is_reachable_from(vehicle.position):
+    for lane_index in network.side_lanes(lane_then):
+        if not network.get_lane(lane_index).is_reachable_from(position):
             continue
         if abs(vehicle.speed) < 1 and not stopped_on_merge_lane:
             continue
@@ -214,10 +257,12 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     MOBIL is evaluated on the state when the timer fires, which the model only
     knows at the start of the horizon. A lane change onto a lane the ego uses or
     may use is kept as a possibility when MOBIL's safety criterion (the braking
-    it imposes on its new follower) passes now, whatever its incentive says.
-    When that follower is the ego, whose plan decides the gap, the criterion is
-    taken at the firing step after the ego's most yielding plan: braking at
-    `ego_braking` [m/s²] while the neighbour holds its speed.
+    it imposes on its new follower) could pass, whatever its incentive says:
+    with everyone driven on at constant speed to the firing step, or, at the
+    first firing, on today's state. When today's follower is the ego, whose
+    plan decides the gap, the ego may also have yielded by then: braking at
+    `ego_braking` [m/s²] while the neighbour holds its speed. A ramp vehicle
+    decides once it has entered the merge lane (`lane_at`).
     Returns (lane index, step) or None.
     """
     if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change
@@ -228,23 +273,28 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     if not firings or abs(vehicle.speed) < 1:
         return None
     # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
+    # The criterion is judged two ways, and either passing keeps the branch: on today's state, and
+    # with everyone driven on at constant speed to the firing (a follower may have passed by then).
+    first = None  # the first firing with a side lane to decide on
     for fire in firings:
-        for lane_index in network.side_lanes(vehicle.lane_index):
+        t = fire * dt
+        lane_then, position = lane_at(vehicle, network, t)
+        if first is None and network.side_lanes(lane_then):
+            first = fire
+        for lane_index in network.side_lanes(lane_then):
             route = Geometry.route_of(lane_index)
-            if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(vehicle.position):
+            if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(position):
                 continue
             _, new_rear = arrays.neighbours(i, route)
-            if new_rear == ego_i:
-                t = fire * dt
+            braking = arrays.follower_braking_at(i, route, t)
+            if new_rear == ego_i:  # or after the ego's most yielding plan
                 v_e = arrays.speed[ego_i]
                 t_brake = min(t, v_e / ego_braking)
                 x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
-                braking = arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
-                                        arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i])
-            elif fire == firings[0]:
-                braking = arrays.idm(new_rear, i)  # another follower: judged on today's state only
-            else:
-                continue
+                braking = max(braking, arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                                     arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i]))
+            elif fire == first:
+                braking = max(braking, arrays.idm(new_rear, i))
             if braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
                 return lane_index, fire
     return None

@@ -47,9 +47,9 @@ class MergeHDV(IDMVehicle):
             if self.mobil(left):
                 self.target_lane_index = left
 
-    def origin_standstill_distance(self) -> float:
-        """IDM's standstill distance to the leader on the lane this vehicle is changing out of."""
-        if self.retry_stopped_merge and self.lane_index == scenario.MERGE_LANE:
+    def standstill_changing_off(self, lane_index) -> float:
+        """IDM's standstill distance to the leader on `lane_index` while changing lanes off it."""
+        if self.retry_stopped_merge and tuple(lane_index) == scenario.MERGE_LANE:
             return MERGE_STANDSTILL_DISTANCE
         return self.DISTANCE_WANTED
 
@@ -64,7 +64,7 @@ class MergeHDV(IDMVehicle):
         if front is not None:
             d = utils.not_zero(self.lane_distance_to(front))
             full = self.desired_gap(self, front)
-            short = full - self.DISTANCE_WANTED + self.origin_standstill_distance()
+            short = full - self.DISTANCE_WANTED + self.standstill_changing_off(self.lane_index)
             origin += self.COMFORT_ACC_MAX * ((full / d) ** 2 - (short / d) ** 2)
         front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
         target = self.acceleration(self, front, rear)
