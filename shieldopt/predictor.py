@@ -38,16 +38,27 @@ class Snapshot:
     obstacle: object | None
     ego_targets: dict[int, tuple[float, int, tuple]]  # action -> (target speed, route, target lane)
     digest: str  # hash of the inputs, for certificates
+    ego_route: int  # the route the ego is on
     # The same, with every possible cut-in made and every lane change still to be decided undone
-    # (None if there is neither): the branch whose gaps count where they are worse.
+    # (None if there is neither): the branch whose gaps count where they are worse. One version
+    # for the candidates that keep the ego's route, one for those that leave it.
     cut_in_params: np.ndarray | None = None
-    cut_ins: list = None  # indices of the neighbours that the branch changes
+    cut_in_params_leaving: np.ndarray | None = None
+    cut_ins: list = None  # indices of the neighbours that either version changes
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
     # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
     unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
+    @property
+    def has_branch(self) -> bool:
+        return self.cut_in_params is not None or self.cut_in_params_leaving is not None
+
     def candidate_params(self, action: int, cut_in: bool = False) -> np.ndarray:
-        p = (self.cut_in_params if cut_in else self.params).copy()
+        p = self.params
+        if cut_in:
+            branch = self.cut_in_params_leaving if self.ego_targets[action][1] != self.ego_route else self.cut_in_params
+            p = branch if branch is not None else self.params
+        p = p.copy()
         p[0], p[1] = self.ego_targets[action][:2]
         return p
 
@@ -137,8 +148,10 @@ class Predictor:
         z0[:4] = (ego.position[0], ego.position[1], ego.heading, ego.speed)
         params = np.zeros(param_size(n))
         n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
-        ego_routes = {t[1] for t in ego_targets.values()} | {Geometry.route_of(ego.lane_index)}
-        cut_ins = []
+        ego_route = Geometry.route_of(ego.lane_index)
+        ego_routes = {t[1] for t in ego_targets.values()} | {ego_route}
+        ego_can_leave = any(t[1] != ego_route for t in ego_targets.values())
+        branch_keep, branch_leave = [], []
         # Predicted targets first: whether a lane change goes on depends on the others' targets.
         predicted = {id(v): predicted_target_lane(v, arrays, index_of[id(v)], network, spec.dt, spec.n_steps)
                      for v in neighbours if v is not None}
@@ -149,6 +162,9 @@ class Predictor:
                 continue
             if lane_change_conflict(v, targets[id(v)], arrays.objects, targets, within=1.0):
                 predicted[id(v)] = (v.lane_index, 0)  # change_lane_policy aborts it on its next act()
+        # Neighbours on their way to another route: by a later MOBIL firing they follow no one there.
+        leaving = {index_of[id(v)]: Geometry.route_of(v.lane_index) for v in neighbours
+                   if v is not None and Geometry.route_of(predicted[id(v)][0]) != Geometry.route_of(v.lane_index)}
         for j, v in enumerate(neighbours):
             base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
             if v is None:
@@ -160,36 +176,52 @@ class Predictor:
             target_lane, switch = predicted[id(v)]
             block = params[base_p:base_p + n_nb + 2 * n_slot]
             self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
-            cut_in = possible_cut_in(v, arrays, i, network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane,
-                                     self.ego_braking)
-            if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
-                    and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
-                cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
-            if id(v) in alternatives and (cut_in is None or alternatives[id(v)][1] < cut_in[1]):
-                cut_in = alternatives[id(v)]  # the earlier change is the one to fear
-            if (cut_in is None and 0 < switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
-                    and Geometry.route_of(v.lane_index) in ego_routes):
-                cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
-            if cut_in is not None:
-                cut_ins.append((j, base_p, v, i, cut_in))
+            # The branch, in two versions: for the candidates that keep the ego's route, and for
+            # those that leave it (then the ego is no follower there for MOBIL to spare).
+            for ego_leaves, branch in ((False, branch_keep), (True, branch_leave)):
+                if ego_leaves and not ego_can_leave:
+                    continue
+                cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
+                                             alternatives, leaving, ego_leaves)
+                if cut_in is not None:
+                    branch.append((j, base_p, v, i, cut_in))
         if obstacle is not None:
             params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
         else:
             params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
         if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
             raise StateError("the environment state holds NaN or inf")
-        cut_in_params = None
-        if cut_ins:
-            cut_in_params = params.copy()
-            for j, base_p, v, i, (lane, step) in cut_ins:
-                block = cut_in_params[base_p:base_p + n_nb + 2 * n_slot]
-                block[:] = 0.0
-                self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step)
+        branch_params = []
+        for branch in (branch_keep, branch_leave):
+            b = None
+            if branch:
+                b = params.copy()
+                for j, base_p, v, i, (lane, step) in branch:
+                    block = b[base_p:base_p + n_nb + 2 * n_slot]
+                    block[:] = 0.0
+                    self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step)
+            branch_params.append(b)
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
-        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, cut_in_params,
-                        [j for j, *_ in cut_ins],
+        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route, *branch_params,
+                        sorted({j for j, *_ in branch_keep + branch_leave}),
                         self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None)
+
+    def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
+                       leaving, ego_leaves):
+        """The lane change (lane, step) that neighbour v makes in the alternative branch, or None."""
+        spec = self.spec
+        cut_in = possible_cut_in(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
+                                 target_lane, self.ego_braking, ego_leaves=ego_leaves, leaving=leaving)
+        if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
+                and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
+            cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
+        if id(v) in alternatives and (cut_in is None or alternatives[id(v)][1] < cut_in[1]):
+            cut_in = alternatives[id(v)]  # the earlier change is the one to fear
+        if (cut_in is None and 0 < switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
+                and Geometry.route_of(v.lane_index) in ego_routes):
+            cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
+        return cut_in
 
     def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
         """MOBIL decisions that another candidate's ego target speed would change.
@@ -288,7 +320,7 @@ class Predictor:
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
         p = np.stack([snap.candidate_params(a) for a in actions], axis=1)
         branches = 1
-        if snap.cut_in_params is not None:  # the cut-in branch, in the same call
+        if snap.has_branch:  # the cut-in branch, in the same call
             p = np.hstack([p, np.stack([snap.candidate_params(a, cut_in=True) for a in actions], axis=1)])
             u = np.hstack([u, u])
             branches = 2

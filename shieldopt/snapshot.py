@@ -110,12 +110,16 @@ class RoadArrays:
             rear = int(idx[np.argmax(self.x[idx])])
         return front, rear
 
-    def follower_braking_at(self, i: int, route: int, t: float) -> float:
-        """IDM acceleration of i's follower on `route`, i ahead of it, with everyone at constant speed for t s."""
+    def follower_braking_at(self, i: int, route: int, t: float, exclude=()) -> float:
+        """IDM acceleration of i's follower on `route`, i ahead of it, with everyone at constant speed for t s.
+
+        Objects in `exclude` are not on `route` by then.
+        """
         x = self.x + self.speed * np.cos(self.heading) * t
         lo, hi = search_window(self.geometry, x[i], route)
         behind = self._on_route[route] & (x >= lo) & (x < x[i])
         behind[i] = False
+        behind[list(exclude)] = False
         if not behind.any():
             return 0.0
         idx = np.flatnonzero(behind)
@@ -251,7 +255,8 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
 
 
 def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
-                    ego_routes: set[int], predicted_lane, ego_braking: float = 6.0):
+                    ego_routes: set[int], predicted_lane, ego_braking: float = 6.0, ego_leaves: bool = False,
+                    leaving: dict | None = None):
     """A side lane toward the ego that the neighbour's next MOBIL decision could still choose.
 
     MOBIL is evaluated on the state when the timer fires, which the model only
@@ -262,7 +267,10 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     first firing, on today's state. When today's follower is the ego, whose
     plan decides the gap, the ego may also have yielded by then: braking at
     `ego_braking` [m/s²] while the neighbour holds its speed. A ramp vehicle
-    decides once it has entered the merge lane (`lane_at`).
+    decides once it has entered the merge lane (`lane_at`). With `ego_leaves`
+    (the ego's plan changes lanes) the ego is no follower on the route it is
+    on; `leaving` maps the objects predicted to change route to the route they
+    leave, where they are no followers at a later firing.
     Returns (lane index, step) or None.
     """
     if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change
@@ -285,8 +293,11 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
             route = Geometry.route_of(lane_index)
             if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(position):
                 continue
-            _, new_rear = arrays.neighbours(i, route)
-            braking = arrays.follower_braking_at(i, route, t)
+            gone = [k for k, r in (leaving or {}).items() if r == route]
+            if ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index):
+                gone.append(ego_i)
+            _, new_rear = arrays.neighbours(i, route, exclude=tuple(k for k in gone if k == ego_i))
+            braking = arrays.follower_braking_at(i, route, t, exclude=gone)
             if new_rear == ego_i:  # or after the ego's most yielding plan
                 v_e = arrays.speed[ego_i]
                 t_brake = min(t, v_e / ego_braking)
