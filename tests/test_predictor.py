@@ -9,7 +9,7 @@ from shieldopt.fidelity import collect, table
 from shieldopt.model import Geometry
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
-from shieldopt.snapshot import RoadArrays
+from shieldopt.snapshot import RoadArrays, predicted_target_lane
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -105,6 +105,41 @@ def test_prediction_follows_a_car_creeping_off_the_merge_lane(empty_env):
     for m, road, _ in simulate_plan(env, 1, None, 7):
         assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
     assert abs(road.vehicles[i].position[1] - car.position[1]) > 0.5  # it did move sideways
+
+
+def test_a_car_merging_in_front_becomes_a_leader_in_the_prediction(empty_env):
+    # At the start the merging car is not on the lower lane, so it is no one's leader there; the
+    # model searches leaders where every vehicle is at each step, as highway-env does.
+    env = empty_env
+    move_ego(env, ("b", "c", 0), 20.0, 25.0)
+    merging = place(env, scenario.MERGE_LANE, 30.0, 18.0, target_speed=18.0)
+    merging.target_lane_index = ("b", "c", 1)
+    follower = place(env, ("b", "c", 1), 12.0, 25.0, target_speed=25.0, enable_lane_change=False)
+    predictor = Predictor(7)
+    snap = predictor.snapshot(env)
+    pred = predictor.predict(snap, [1])[0]
+    row, i = snap.neighbours.index(follower) + 1, env.unwrapped.road.vehicles.index(follower)
+    for m, road, _ in simulate_plan(env, 1, None, 7):
+        assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
+    assert road.vehicles[i].speed < 24.0  # it did brake for the merging car
+
+
+def test_a_ramp_vehicle_decides_on_the_merge_lane_it_is_about_to_enter(empty_env):
+    # On the ramp's last segment there is no side lane; MOBIL's timer still fires there. The first
+    # firing after the car has entered the merge lane is its real decision.
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 40.0, 25.0)  # ahead on the lane the car merges into
+    network = env.unwrapped.road.network
+    converging = network.get_lane(scenario.RAMP_CONVERGING)
+    car = place(env, scenario.RAMP_CONVERGING, converging.length - 10.0, 20.0, target_speed=20.0)
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    car.timer = car.LANE_CHANGE_DELAY - 9.5 * dt  # fires at step 10, 0.67 s on: on the merge lane by then
+    arrays = RoadArrays.of(env.unwrapped.road, Geometry.from_network(network))
+    target, step = predicted_target_lane(car, arrays, arrays.index(car), network, dt, 21)
+    assert (tuple(target), step) == (("b", "c", 1), 10)
+    car.timer = car.LANE_CHANGE_DELAY - 1.5 * dt  # fires at step 2, on the ramp, and next at step 17
+    target, step = predicted_target_lane(car, arrays, arrays.index(car), network, dt, 15)
+    assert tuple(target) == scenario.RAMP_CONVERGING and step == 15  # no decision within 15 steps
 
 
 def test_nan_in_the_state_is_a_clear_error():
