@@ -115,9 +115,12 @@ class RoadArrays:
 
         Objects in `exclude` are not on `route` by then.
         """
+        g = self.geometry
         x = self.x + self.speed * np.cos(self.heading) * t
-        lo, hi = search_window(self.geometry, x[i], route)
-        behind = self._on_route[route] & (x >= lo) & (x < x[i])
+        y = self.y + self.speed * np.sin(self.heading) * t  # a car finishing a lane change has left by then
+        on_route = np.abs(y - route_centre_y(g, x, route)) <= g.lane_width / 2 + LANE_MARGIN
+        lo, hi = search_window(g, x[i], route)
+        behind = on_route & (x >= lo) & (x < x[i])
         behind[i] = False
         behind[list(exclude)] = False
         if not behind.any():
