@@ -170,14 +170,33 @@ def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
 
     Replays the vehicle's timer as highway-env advances it: checked at act(),
     reset to 0 when it fires, advanced by dt at step().
+    While `follow_road` has already moved the target to the next segment of the
+    vehicle's route and the vehicle is not on it yet, `change_lane_policy` returns
+    before its timer check: no firing until it is (at constant speed), and the
+    timer runs on meanwhile.
     """
+    blocked = steps_to_next_segment(vehicle, dt) if segment_switch_pending(vehicle) else 0
     timer, firings = vehicle.timer, []
     for m in range(n_steps):
-        if timer > vehicle.LANE_CHANGE_DELAY:
+        if m >= blocked and timer > vehicle.LANE_CHANGE_DELAY:
             firings.append(m)
             timer = 0.0
         timer += dt
     return firings
+
+
+def segment_switch_pending(vehicle) -> bool:
+    """Whether the vehicle's target is the next segment of its own route, not another lane."""
+    return (tuple(vehicle.lane_index) != tuple(vehicle.target_lane_index)
+            and Geometry.route_of(vehicle.lane_index) == Geometry.route_of(vehicle.target_lane_index))
+
+
+def steps_to_next_segment(vehicle, dt: float) -> int:
+    """Simulation steps until the vehicle reaches the start of its target lane, at constant speed."""
+    s = vehicle.road.network.get_lane(vehicle.target_lane_index).local_coordinates(vehicle.position)[0]
+    if s >= 0:
+        return 0
+    return int(math.ceil(-s / max(vehicle.speed * dt, 1e-6)))
 
 
 def lane_change_conflict(vehicle, target, objects, targets: dict, within: float) -> bool:
@@ -235,7 +254,9 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
     has a side lane to decide on; if that is within the horizon and MOBIL
     recommends a side lane, the change starts at that step.
     """
-    if vehicle.lane_index != vehicle.target_lane_index or not isinstance(vehicle, IDMVehicle):
+    if not isinstance(vehicle, IDMVehicle):
+        return vehicle.target_lane_index, 0
+    if vehicle.lane_index != vehicle.target_lane_index and not segment_switch_pending(vehicle):
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
@@ -276,8 +297,9 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     leave, where they are no followers at a later firing.
     Returns (lane index, step) or None.
     """
-    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change
-            or vehicle.lane_index != vehicle.target_lane_index or predicted_lane != vehicle.lane_index):
+    changing = vehicle.lane_index != vehicle.target_lane_index and not segment_switch_pending(vehicle)
+    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing
+            or predicted_lane != vehicle.lane_index):
         return None
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
     firings = [m for m in mobil_firings(vehicle, dt, n_steps) if m > 0]
