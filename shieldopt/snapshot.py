@@ -318,10 +318,11 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
             route = Geometry.route_of(lane_index)
             if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(position):
                 continue
-            gone = [k for k, r in (leaving or {}).items() if r == route]
-            if ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index):
-                gone.append(ego_i)
-            _, new_rear = arrays.neighbours(i, route, exclude=tuple(k for k in gone if k == ego_i))
+            # Who is no follower on this route at the firing: those predicted to leave it, and the
+            # ego if its plan leaves it (then not even today).
+            ego_gone = ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index)
+            gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
+            _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
             braking = arrays.follower_braking_at(i, route, t, exclude=gone)
             if new_rear == ego_i:  # or after the ego's most yielding plan
                 v_e = arrays.speed[ego_i]
