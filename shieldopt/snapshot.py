@@ -191,6 +191,11 @@ def segment_switch_pending(vehicle) -> bool:
             and Geometry.route_of(vehicle.lane_index) == Geometry.route_of(vehicle.target_lane_index))
 
 
+def changing_lanes(vehicle) -> bool:
+    """Whether a lane change is under way: a target on another lane, not the next segment of its own."""
+    return tuple(vehicle.lane_index) != tuple(vehicle.target_lane_index) and not segment_switch_pending(vehicle)
+
+
 def steps_to_next_segment(vehicle, dt: float) -> int:
     """Simulation steps until the vehicle reaches the start of its target lane, at constant speed."""
     s = vehicle.road.network.get_lane(vehicle.target_lane_index).local_coordinates(vehicle.position)[0]
@@ -254,9 +259,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
     has a side lane to decide on; if that is within the horizon and MOBIL
     recommends a side lane, the change starts at that step.
     """
-    if not isinstance(vehicle, IDMVehicle):
-        return vehicle.target_lane_index, 0
-    if vehicle.lane_index != vehicle.target_lane_index and not segment_switch_pending(vehicle):
+    if not isinstance(vehicle, IDMVehicle) or changing_lanes(vehicle):
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
@@ -297,8 +300,7 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     leave, where they are no followers at a later firing.
     Returns (lane index, step) or None.
     """
-    changing = vehicle.lane_index != vehicle.target_lane_index and not segment_switch_pending(vehicle)
-    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing
+    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
             or predicted_lane != vehicle.lane_index):
         return None
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it.

@@ -89,6 +89,20 @@ def test_neighbour_search_and_mobil_match_highway_env():
     assert checked > 500
 
 
+def assert_predicted_exactly(env, vehicle, horizon: int = 7):
+    """IDLE for `horizon` policy steps: the model's path of `vehicle` is highway-env's to 1e-6 m.
+
+    Returns the vehicle's simulated copy at the end of the horizon.
+    """
+    predictor = Predictor(horizon)
+    snap = predictor.snapshot(env)
+    pred = predictor.predict(snap, [1])[0]
+    row, i = snap.neighbours.index(vehicle) + 1, env.unwrapped.road.vehicles.index(vehicle)
+    for m, road, _ in simulate_plan(env, 1, None, horizon):
+        assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
+    return road.vehicles[i]
+
+
 def test_prediction_follows_a_car_creeping_off_the_merge_lane(empty_env):
     # MergeHDV's shorter standstill distance on the lane it merges off is in the model:
     # a car stopped 10 m behind the obstacle is predicted as it creeps into its lane change.
@@ -98,13 +112,8 @@ def test_prediction_follows_a_car_creeping_off_the_merge_lane(empty_env):
     for _ in range(3):  # it starts its lane change
         env.step(1)
     assert car.target_lane_index != car.lane_index
-    predictor = Predictor(7)
-    snap = predictor.snapshot(env)
-    pred = predictor.predict(snap, [1])[0]
-    row, i = snap.neighbours.index(car) + 1, env.unwrapped.road.vehicles.index(car)
-    for m, road, _ in simulate_plan(env, 1, None, 7):
-        assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
-    assert abs(road.vehicles[i].position[1] - car.position[1]) > 0.5  # it did move sideways
+    simulated = assert_predicted_exactly(env, car)
+    assert abs(simulated.position[1] - car.position[1]) > 0.5  # it did move sideways
 
 
 def test_a_car_merging_in_front_becomes_a_leader_in_the_prediction(empty_env):
@@ -115,13 +124,7 @@ def test_a_car_merging_in_front_becomes_a_leader_in_the_prediction(empty_env):
     merging = place(env, scenario.MERGE_LANE, 30.0, 18.0, target_speed=18.0)
     merging.target_lane_index = ("b", "c", 1)
     follower = place(env, ("b", "c", 1), 12.0, 25.0, target_speed=25.0, enable_lane_change=False)
-    predictor = Predictor(7)
-    snap = predictor.snapshot(env)
-    pred = predictor.predict(snap, [1])[0]
-    row, i = snap.neighbours.index(follower) + 1, env.unwrapped.road.vehicles.index(follower)
-    for m, road, _ in simulate_plan(env, 1, None, 7):
-        assert np.linalg.norm(road.vehicles[i].position - pred.traj[row, :2, m]) < 1e-6
-    assert road.vehicles[i].speed < 24.0  # it did brake for the merging car
+    assert assert_predicted_exactly(env, follower).speed < 24.0  # it did brake for the merging car
 
 
 def test_a_ramp_vehicle_decides_on_the_merge_lane_it_is_about_to_enter(empty_env):
