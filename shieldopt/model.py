@@ -37,6 +37,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
 from shieldopt import scenario
+from shieldopt.compiled import compile_functions
 
 # highway-env's controller and IDM constants, read from the installed classes.
 KP_A = ControlledVehicle.KP_A
@@ -277,8 +278,118 @@ def _leader(g, me, candidates, route):
     return best_d, best_v, found > 0.5
 
 
-def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
-    """rollout(z0, p, u) -> (traj, gaps, dy, a_ego, terminal, dy_target).
+def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
+    """step(s, p, u_m, m) -> (s_next, gaps, dy, a_ego): one simulation step of the roll-out.
+
+    s: the vehicles' states [x, y, heading, speed], the ego then each neighbour
+    (4·(N+1)), then the unmodelled leaders' [x, speed], two slots per neighbour
+    (4·N). u_m: the ego's correction during this step; m: the step's index.
+    It does not depend on the horizon, so one compiled step serves every T_n.
+    """
+    n, dt = spec.n_neighbours, spec.dt
+    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    n_p = param_size(n)
+    s_sym = ca.SX.sym("s", 4 * (n + 1) + 4 * n)
+    p_sym = ca.SX.sym("p", n_p)
+    u_m, m = ca.SX.sym("u_m"), ca.SX.sym("m")
+
+    ego_vt, ego_route = p_sym[0], p_sym[1]
+    nb, slots = [], []
+    for i in range(n):
+        base = n_ego + i * (n_nb + 2 * n_slot)
+        nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
+        slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
+    obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
+    obstacle = (obs_x, obs_y, obs_present)
+
+    states = [tuple(s_sym[4 * i + k] for k in range(4)) for i in range(n + 1)]
+    e0 = 4 * (n + 1)
+    externals = [[(s_sym[e0 + 4 * i + 2 * r], s_sym[e0 + 4 * i + 2 * r + 1]) for r in range(2)] for i in range(n)]
+
+    ego = states[0]
+    # Ego: speed controller towards the target speed, plus the shield's correction.
+    acc_e = KP_A * (ego_vt - ego[3]) + u_m
+    x, y, psi, v = _bicycle(ego, _steering(g, *ego, ego_route), acc_e, dt)
+    new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
+    for i in range(n):
+        me, q = states[1 + i], nb[i]
+        target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
+        ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
+        ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along, ca.SX(0.0))
+        slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
+                      for slot, ext in zip(slots[i], externals[i])]
+        # The other modelled vehicles and the obstacle are leader candidates too, found where they
+        # are at each step: a car that merges into a lane during the horizon becomes a leader there.
+        others = [(o[0], o[1], nb[j]["present"], o[3] * ca.cos(o[2] - me[2]), ca.SX(0.0))
+                  for j, o in enumerate(states[1:]) if j != i]
+        others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0)))
+        v0 = ca.fmin(q["target_speed"], g.speed_limit)
+        origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
+        acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
+        acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
+        # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
+        # also brakes for the origin lane's leader, at its own standstill distance there.
+        own = _lane_distances(g, me)
+        nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
+        acc_origin = _idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
+        acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
+        acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
+        acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
+        delta = _steering(g, *me, target)
+        crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
+        x, y, psi, v = _bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt)
+        new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
+    new_externals = [_external_step(slot, ext, m * dt, g, dt) for i in range(n)
+                     for slot, ext in zip(slots[i], externals[i])]
+    ego = new_states[0]
+    # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
+    # corners reach further along x and y than its length and width do.
+    ex_e, ey_e = _extents(VEHICLE_LENGTH, VEHICLE_WIDTH, ego[2])
+    row_gap, row_clear = [], []
+    for i in range(n):
+        o = new_states[1 + i]
+        ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
+        row_gap.append(ca.fabs(o[0] - ego[0]) - ex_e - ex)
+        row_clear.append(ca.fabs(o[1] - ego[1]) - ey_e - ey)
+    row_gap.append(ca.fabs(obs_x - ego[0]) - ex_e - g.obstacle_length / 2)
+    row_clear.append(ca.fabs(obs_y - ego[1]) - ey_e - g.obstacle_length / 2)
+    s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
+    return ca.Function("step", [s_sym, p_sym, u_m, m],
+                       [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],
+                       ["s", "p", "u_m", "m"], ["s_next", "gaps", "dy", "a_ego"], {"cse": True})
+
+
+def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
+    """final(z, p) -> (terminal, dy_target) from the vehicles' states at the end of the horizon."""
+    n = spec.n_neighbours
+    z, p = ca.SX.sym("z", 4 * (n + 1)), ca.SX.sym("p", param_size(n))
+    ego_route, obs_x, obs_y = p[1], p[-3], p[-2]
+    states = [tuple(z[4 * i + k] for k in range(4)) for i in range(n + 1)]
+    ego = states[0]
+    terminal = [ego[3], ego[0]]
+    dy_target = []
+    for o in states[1:]:
+        terminal += [o[3], o[0] - ego[0]]
+        dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
+    terminal += [ca.SX(0.0), obs_x - ego[0]]
+    dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
+    return ca.Function("final", [z, p], [ca.densify(ca.vertcat(*terminal)), ca.densify(ca.vertcat(*dy_target))],
+                       ["z", "p"], ["terminal", "dy_target"], {"cse": True})
+
+
+def external_indices(n: int) -> list[int]:
+    """Where in p each unmodelled leader's starting [x, speed] sits, in the step state's order."""
+    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    idx = []
+    for i in range(n):
+        for r in range(2):
+            slot = n_ego + i * (n_nb + 2 * n_slot) + n_nb + r * n_slot
+            idx += [slot + n + 2, slot + n + 3]  # external_x, external_speed
+    return idx
+
+
+def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function) -> ca.Function:
+    """rollout(z0, p, u) -> (traj, gaps, dy, a_ego, terminal, dy_target), `step` applied M times.
 
     z0: [x, y, heading, speed] of the ego, then of each neighbour: (4·(N+1),).
     p:  EGO_PARAMS, then NEIGHBOUR_PARAMS for each neighbour, then the
@@ -293,95 +404,22 @@ def build_rollout(spec: ModelSpec, g: Geometry) -> ca.Function:
     terminal: final ego speed and x, then each object's final speed and x_j − x_e;
     dy_target: (N+1,) each object's final lateral offset from the ego's target route.
     """
-    n, T, M, dt = spec.n_neighbours, spec.horizon, spec.n_steps, spec.dt
-    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
-    n_p = param_size(n)
-    z0 = ca.SX.sym("z0", 4 * (n + 1))
-    p_sym = ca.SX.sym("p", n_p)
-    u_sym = ca.SX.sym("u", T)
-
-    ego_vt, ego_route = p_sym[0], p_sym[1]
-    nb, slots = [], []
-    for i in range(n):
-        base = n_ego + i * (n_nb + 2 * n_slot)
-        nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
-        slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
-    obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
-    obstacle = (obs_x, obs_y, obs_present)
-
-    states = [tuple(z0[4 * i + k] for k in range(4)) for i in range(n + 1)]
-    n_w = n + 1  # one-hot weights before SLOT_PARAMS
-    externals = [[(slot[n_w + 1], slot[n_w + 2]) for slot in slots[i]] for i in range(n)]
-    traj = [ca.vertcat(*[s for st in states for s in st])]
-    gaps, dys, a_ego = [], [], []
+    n, T, M = spec.n_neighbours, spec.horizon, spec.n_steps
+    nz = 4 * (n + 1)
+    z0, p, u = ca.MX.sym("z0", nz), ca.MX.sym("p", param_size(n)), ca.MX.sym("u", T)
+    s = ca.vertcat(z0, p[external_indices(n)]) if n else z0
+    traj, gaps, dys, a_ego = [z0], [], [], []
     for m in range(M):
-        ego = states[0]
-        # Ego: speed controller towards the target speed, plus the shield's correction.
-        acc_e = KP_A * (ego_vt - ego[3]) + u_sym[m // spec.steps_per_action]
-        x, y, psi, v = _bicycle(ego, _steering(g, *ego, ego_route), acc_e, dt)
-        new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
-        a_ego.append(acc_e)
-        for i in range(n):
-            me, q = states[1 + i], nb[i]
-            target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
-            ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
-            ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along, ca.SX(0.0))
-            slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
-                          for slot, ext in zip(slots[i], externals[i])]
-            # The other modelled vehicles and the obstacle are leader candidates too, found where they
-            # are at each step: a car that merges into a lane during the horizon becomes a leader there.
-            others = [(o[0], o[1], nb[j]["present"], o[3] * ca.cos(o[2] - me[2]), ca.SX(0.0))
-                      for j, o in enumerate(states[1:]) if j != i]
-            others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0)))
-            v0 = ca.fmin(q["target_speed"], g.speed_limit)
-            origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
-            acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
-            acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
-            # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
-            # also brakes for the origin lane's leader, at its own standstill distance there.
-            own = _lane_distances(g, me)
-            nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
-            acc_origin = _idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
-            acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
-            acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
-            acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
-            delta = _steering(g, *me, target)
-            crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
-            x, y, psi, v = _bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt)
-            new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
-        states = new_states
-        externals = [[_external_step(slot, ext, m * dt, g, dt) for slot, ext in zip(slots[i], externals[i])]
-                     for i in range(n)]
-        traj.append(ca.vertcat(*[s for st in states for s in st]))
-        ego = states[0]
-        # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
-        # corners reach further along x and y than its length and width do.
-        ex_e, ey_e = _extents(VEHICLE_LENGTH, VEHICLE_WIDTH, ego[2])
-        row_gap, row_clear = [], []
-        for i in range(n):
-            o = states[1 + i]
-            ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
-            row_gap.append(ca.fabs(o[0] - ego[0]) - ex_e - ex)
-            row_clear.append(ca.fabs(o[1] - ego[1]) - ey_e - ey)
-        row_gap.append(ca.fabs(obs_x - ego[0]) - ex_e - g.obstacle_length / 2)
-        row_clear.append(ca.fabs(obs_y - ego[1]) - ey_e - g.obstacle_length / 2)
-        gaps.append(ca.vertcat(*row_gap))
-        dys.append(ca.vertcat(*row_clear))
-
-    ego = states[0]
-    terminal = [ego[3], ego[0]]
-    dy_target = []
-    for i in range(n):
-        o = states[1 + i]
-        terminal += [o[3], o[0] - ego[0]]
-        dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
-    terminal += [ca.SX(0.0), obs_x - ego[0]]
-    dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
-    return ca.Function(
-        "rollout", [z0, p_sym, u_sym],
-        [ca.densify(o) for o in (ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
-                                 ca.vertcat(*terminal), ca.vertcat(*dy_target))],
-        ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"], {"cse": True})
+        s, gap, dy, acc = step(s, p, u[m // spec.steps_per_action], m)
+        traj.append(s[:nz])
+        gaps.append(gap)
+        dys.append(dy)
+        a_ego.append(acc)
+    terminal, dy_target = final(s[:nz], p)
+    return ca.Function("rollout", [z0, p, u],
+                       [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
+                        terminal, dy_target],
+                       ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"])
 
 
 def _lane_distances(g: Geometry, state):
@@ -430,8 +468,10 @@ class Functions:
 @lru_cache(maxsize=16)
 def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
     """Build (once per process and configuration) the roll-out and the ego sensitivities."""
-    rollout = build_rollout(spec, geometry)
-    return Functions(rollout, build_sensitivity(spec, geometry), {})
+    # Two libraries: the step does not depend on the horizon, so every T_n shares its compilation.
+    step, final = compile_functions([build_step(spec, geometry), build_final(spec, geometry)])
+    (sensitivity,) = compile_functions([build_sensitivity(spec, geometry)])
+    return Functions(build_rollout(spec, step, final), sensitivity, {})
 
 
 class BufferedFunction:

@@ -1,12 +1,15 @@
 """The CasADi predictor against highway-env's own models (SPEC §2)."""
 
+import casadi as ca
 import numpy as np
 import pytest
 
 import shieldopt
 from shieldopt import scenario
 from shieldopt.fidelity import collect, table
-from shieldopt.model import Geometry
+from shieldopt.compiled import compile_functions
+from shieldopt.model import (Geometry, ModelSpec, build_final, build_rollout, build_sensitivity,
+                             build_step)
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
 from shieldopt.snapshot import RoadArrays, predicted_target_lane
@@ -46,6 +49,36 @@ def test_horizons_build_and_predict(horizon):
     for p in out:
         assert p.gaps.shape == (6, 3 * horizon) and p.jac_gaps.shape == (6, 3 * horizon, horizon)
         assert np.all(np.isfinite(p.traj)) and np.all(np.isfinite(p.jac_gaps))
+
+
+def test_the_compiled_model_matches_the_virtual_machine(tmp_path, monkeypatch):
+    """C code generation is a speed-up only: the same roll-out and sensitivities, bit for bit."""
+    env = shieldopt.make_env("hard", seed=2)
+    env.reset()
+    spec = ModelSpec(5, 5, 3, 1 / 15)
+    geometry = Geometry.from_network(env.unwrapped.road.network)
+    step, final, sens = build_step(spec, geometry), build_final(spec, geometry), build_sensitivity(spec, geometry)
+    monkeypatch.setenv("SHIELDOPT_CACHE", str(tmp_path))
+    compiled_step, compiled_final, compiled_sens = compile_functions([step, final, sens])
+    assert compiled_step.is_a("External") and list(tmp_path.glob("model-*.so"))
+    pred = Predictor(5)
+    snap = pred.snapshot(env)
+    rng = np.random.default_rng(0)
+    z, p, u = snap.z0, snap.candidate_params(3), rng.normal(size=5)
+    for vm, c in ((build_rollout(spec, step, final), build_rollout(spec, compiled_step, compiled_final)),
+                  (sens, compiled_sens)):
+        args = (z, p, u) if vm.name() == "rollout" else (z[:4], p[:2], u)
+        for a, b in zip(vm(*args), c(*args)):
+            assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_without_a_compiler_the_model_stays_in_the_virtual_machine(tmp_path, monkeypatch):
+    monkeypatch.setenv("SHIELDOPT_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    fn = ca.Function("twice", [x := ca.SX.sym("x")], [2 * x])
+    with pytest.warns(RuntimeWarning, match="virtual machine"):
+        (out,) = compile_functions([fn])
+    assert out is fn
 
 
 def test_gap_jacobian_matches_finite_differences():
