@@ -69,16 +69,21 @@ def bench_decisions(states, configs) -> dict:
 
 
 def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int) -> dict:
-    """Median wall time of an env step with and without the shield, same seeds and actions."""
-    times = {"unshielded": [], "shielded": []}
-    for label in ("unshielded", "shielded"):
-        env = shieldopt.make_env("hard", seed=seed)
-        if label == "shielded":
-            env = ShieldWrapper(env, Shield(kind, horizon))
-        rng = np.random.default_rng(seed)
+    """Wall time of an env step with and without the shield, the two envs stepped in lockstep.
+
+    Same seeds and the same random actions; which env steps first alternates, so
+    load on the machine falls on both alike.
+    """
+    envs = {"unshielded": shieldopt.make_env("hard", seed=seed),
+            "shielded": ShieldWrapper(shieldopt.make_env("hard", seed=seed), Shield(kind, horizon))}
+    times = {label: [] for label in envs}
+    for env in envs.values():
         env.reset()
-        for _ in range(n_steps):
-            action = int(rng.integers(5))
+    rng = np.random.default_rng(seed)
+    for k in range(n_steps):
+        action = int(rng.integers(5))
+        for label in (("unshielded", "shielded") if k % 2 else ("shielded", "unshielded")):
+            env = envs[label]
             t0 = time.perf_counter()
             _, _, terminated, truncated, _ = env.step(action)
             times[label].append((time.perf_counter() - t0) * 1e3)

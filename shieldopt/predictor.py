@@ -14,10 +14,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import RoadArrays, lane_change_conflict, possible_cut_in, predicted_target_lane
+from shieldopt.snapshot import (RoadArrays, lane_change_conflict, possible_cut_in, possible_second_change,
+                                predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -157,11 +158,17 @@ class Predictor:
                      for v in neighbours if v is not None}
         targets = {k: lane for k, (lane, _) in predicted.items()}
         alternatives = self.mobil_alternatives(neighbours, predicted, arrays, index_of, ego_i, ego_targets, network)
+        aborted = {}  # predicted changes the abort rule undoes: the branch keeps them
         for v in neighbours:
             if v is None or tuple(targets[id(v)]) == tuple(v.lane_index):
                 continue
-            if lane_change_conflict(v, targets[id(v)], arrays.objects, targets, within=1.0):
-                predicted[id(v)] = (v.lane_index, 0)  # change_lane_policy aborts it on its next act()
+            # change_lane_policy aborts a change on its next act() when another vehicle heading for the
+            # same lane is just ahead; a change that one is predicted to start only later does not count.
+            first_check = predicted[id(v)][1] + 1
+            heading_there = {k: lane for k, (lane, step) in predicted.items() if step <= first_check}
+            if lane_change_conflict(v, targets[id(v)], arrays.objects, heading_there, within=1.0):
+                aborted[id(v)] = predicted[id(v)]
+                predicted[id(v)] = (v.lane_index, 0)
         # Neighbours on their way to another route: by a later MOBIL firing they follow no one there.
         leaving = {index_of[id(v)]: Geometry.route_of(v.lane_index) for v in neighbours
                    if v is not None and Geometry.route_of(predicted[id(v)][0]) != Geometry.route_of(v.lane_index)}
@@ -182,7 +189,7 @@ class Predictor:
                 if ego_leaves and not ego_can_leave:
                     continue
                 cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
-                                             alternatives, leaving, ego_leaves)
+                                             alternatives, aborted, leaving, ego_leaves)
                 if cut_in is not None:
                     branch.append((j, base_p, v, i, cut_in))
         if obstacle is not None:
@@ -196,10 +203,10 @@ class Predictor:
             b = None
             if branch:
                 b = params.copy()
-                for j, base_p, v, i, (lane, step) in branch:
+                for j, base_p, v, i, (lane, step, origin) in branch:
                     block = b[base_p:base_p + n_nb + 2 * n_slot]
                     block[:] = 0.0
-                    self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step)
+                    self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
             branch_params.append(b)
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
@@ -208,20 +215,30 @@ class Predictor:
                         self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None)
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
-                       leaving, ego_leaves):
-        """The lane change (lane, step) that neighbour v makes in the alternative branch, or None."""
+                       aborted, leaving, ego_leaves):
+        """The lane change (lane, step, origin lane) that neighbour v makes in the alternative branch, or None.
+
+        The origin lane is v's own, except for a second change: then it is the lane the first leads to.
+        """
         spec = self.spec
         cut_in = possible_cut_in(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
                                  target_lane, self.ego_braking, ego_leaves=ego_leaves, leaving=leaving)
         if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
                 and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
             cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
-        if id(v) in alternatives and (cut_in is None or alternatives[id(v)][1] < cut_in[1]):
-            cut_in = alternatives[id(v)]  # the earlier change is the one to fear
+        for other in (alternatives, aborted):
+            if id(v) in other and (cut_in is None or other[id(v)][1] < cut_in[1]):
+                cut_in = other[id(v)]  # the earlier change is the one to fear
         if (cut_in is None and 0 < switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
                 and Geometry.route_of(v.lane_index) in ego_routes):
             cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
-        return cut_in
+        if cut_in is not None:
+            return (*cut_in, v.lane_index)
+        second = possible_second_change(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
+                                        target_lane, switch, self.ego_braking, ego_leaves=ego_leaves,
+                                        leaving=leaving)
+        # In the branch the car heads for its first target lane from the start, then changes again.
+        return None if second is None else (*second, target_lane)
 
     def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
         """MOBIL decisions that another candidate's ego target speed would change.
@@ -233,12 +250,15 @@ class Predictor:
         """
         current = arrays.target_speed[ego_i]
         speeds = sorted({t[0] for t in ego_targets.values()} - {current})
+        # MOBIL weighs the ego only as a follower, on the neighbour's own or new route.
+        followed = [v for v in neighbours if v is not None
+                    and any(arrays.neighbours(index_of[id(v)], route)[1] == ego_i for route in (UPPER, LOWER, RAMP))]
         alternatives = {}
         try:
             for speed in speeds:
                 arrays.target_speed[ego_i] = speed
-                for v in neighbours:
-                    if v is None or id(v) in alternatives:
+                for v in followed:
+                    if id(v) in alternatives:
                         continue
                     alt = predicted_target_lane(v, arrays, index_of[id(v)], network, self.spec.dt, self.spec.n_steps)
                     if tuple(alt[0]) != tuple(predicted[id(v)][0]):
@@ -272,12 +292,16 @@ class Predictor:
         half = np.array([np.hypot(v.LENGTH, v.WIDTH) / 2 for v in others])
         return lo, hi, half
 
-    def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch) -> None:
-        """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego)."""
+    def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None) -> None:
+        """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego).
+
+        `origin_lane` (default: v's lane) is the lane it changes off at `switch`.
+        """
         n, n_nb, n_slot = self.n_neighbours, len(NEIGHBOUR_PARAMS), slot_size(self.n_neighbours)
-        origin, target = Geometry.route_of(v.lane_index), Geometry.route_of(target_lane)
+        origin_lane = v.lane_index if origin_lane is None else origin_lane
+        origin, target = Geometry.route_of(origin_lane), Geometry.route_of(target_lane)
         # A change off the ramp route is a change off the merge lane, even if the car is not on it yet.
-        changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else v.lane_index
+        changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else origin_lane
         standstill = v.standstill_changing_off(changing_off) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
         block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill)
         for r, route in enumerate((origin, target)):

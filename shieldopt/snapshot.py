@@ -80,8 +80,9 @@ class RoadArrays:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
         self._on_route = {r: np.abs(self.y - route_centre_y(g, self.x, r)) <= reach for r in (UPPER, LOWER, RAMP)}
-        self._neighbours: dict = {}  # positions never change after construction, so the searches keep
-
+        # Positions never change after construction, so the searches keep; the braking results keep
+        # with the target speeds they were computed for.
+        self._neighbours: dict = {}
 
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)
@@ -110,11 +111,18 @@ class RoadArrays:
             rear = int(idx[np.argmax(self.x[idx])])
         return front, rear
 
-    def follower_braking_at(self, i: int, route: int, t: float, exclude=()) -> float:
-        """IDM acceleration of i's follower on `route`, i ahead of it, with everyone at constant speed for t s.
+    def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
+        """i's follower on `route` and its IDM acceleration behind i, with everyone at constant speed for t s.
 
-        Objects in `exclude` are not on `route` by then.
+        Objects in `exclude` are not on `route` by then. (None, 0) if there is no
+        follower; the acceleration is 0 behind a static object.
         """
+        key = ("follower", i, route, t, tuple(sorted(exclude)), self.target_speed.tobytes())
+        if key not in self._neighbours:
+            self._neighbours[key] = self._follower_at(i, route, t, exclude)
+        return self._neighbours[key]
+
+    def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float]:
         g = self.geometry
         x = self.x + self.speed * np.cos(self.heading) * t
         y = self.y + self.speed * np.sin(self.heading) * t  # a car finishing a lane change has left by then
@@ -124,13 +132,13 @@ class RoadArrays:
         behind[i] = False
         behind[list(exclude)] = False
         if not behind.any():
-            return 0.0
+            return None, 0.0
         idx = np.flatnonzero(behind)
         rear = int(idx[np.argmax(x[idx])])
         if not self.is_vehicle[rear]:
-            return 0.0
+            return rear, 0.0
         v_front = self.speed[i] * math.cos(self.heading[i] - self.heading[rear])
-        return self.idm_of(self.speed[rear], self.target_speed[rear], x[i] - x[rear], v_front)
+        return rear, self.idm_of(self.speed[rear], self.target_speed[rear], x[i] - x[rear], v_front)
 
     def idm(self, i: int | None, front: int | None) -> float:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
@@ -170,15 +178,14 @@ def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
 
     Replays the vehicle's timer as highway-env advances it: checked at act(),
     reset to 0 when it fires, advanced by dt at step().
-    While `follow_road` has already moved the target to the next segment of the
-    vehicle's route and the vehicle is not on it yet, `change_lane_policy` returns
-    before its timer check: no firing until it is (at constant speed), and the
-    timer runs on meanwhile.
+    While `follow_road` has moved the target to the next segment of the vehicle's
+    route and the vehicle is not on it yet, `change_lane_policy` returns before
+    its timer check: no firing then (at constant speed), and the timer runs on.
     """
-    blocked = steps_to_next_segment(vehicle, dt) if segment_switch_pending(vehicle) else 0
+    blocked = segment_switch_steps(vehicle, dt)
     timer, firings = vehicle.timer, []
     for m in range(n_steps):
-        if m >= blocked and timer > vehicle.LANE_CHANGE_DELAY:
+        if m not in blocked and timer > vehicle.LANE_CHANGE_DELAY:
             firings.append(m)
             timer = 0.0
         timer += dt
@@ -194,6 +201,25 @@ def segment_switch_pending(vehicle) -> bool:
 def changing_lanes(vehicle) -> bool:
     """Whether a lane change is under way: a target on another lane, not the next segment of its own."""
     return tuple(vehicle.lane_index) != tuple(vehicle.target_lane_index) and not segment_switch_pending(vehicle)
+
+
+def segment_switch_steps(vehicle, dt: float) -> range:
+    """The act() steps, at constant speed, at which the target is the next segment and the vehicle not on it yet.
+
+    `follow_road` moves the target once the vehicle is within half its length of
+    its segment's end; the vehicle's lane becomes the next segment past that end.
+    """
+    if segment_switch_pending(vehicle):
+        return range(0, steps_to_next_segment(vehicle, dt))
+    network = vehicle.road.network
+    lane_index = tuple(vehicle.lane_index)
+    if tuple(vehicle.target_lane_index) != lane_index or not network.graph.get(lane_index[1]):
+        return range(0)  # changing lanes, or on the last segment
+    lane = network.get_lane(lane_index)
+    s = lane.local_coordinates(vehicle.position)[0]
+    ds = max(vehicle.speed * dt, 1e-6)
+    start = max(0, math.floor((lane.length - vehicle.LENGTH / 2 - s) / ds) + 1)
+    return range(start, max(start, math.floor((lane.length - s) / ds) + 1))
 
 
 def steps_to_next_segment(vehicle, dt: float) -> int:
@@ -284,11 +310,11 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
 def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
                     ego_routes: set[int], predicted_lane, ego_braking: float = 6.0, ego_leaves: bool = False,
                     leaving: dict | None = None):
-    """A side lane toward the ego that the neighbour's next MOBIL decision could still choose.
+    """A side lane that the neighbour's next MOBIL decision could still choose, onto or off the ego's lanes.
 
     MOBIL is evaluated on the state when the timer fires, which the model only
-    knows at the start of the horizon. A lane change onto a lane the ego uses or
-    may use is kept as a possibility when MOBIL's safety criterion (the braking
+    knows at the start of the horizon. A lane change onto or off a lane the ego
+    uses or may use is kept as a possibility when MOBIL's safety criterion (the braking
     it imposes on its new follower) could pass, whatever its incentive says:
     with everyone driven on at constant speed to the firing step, or, at the
     first firing, on today's state. When today's follower is the ego, whose
@@ -298,6 +324,8 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     (the ego's plan changes lanes) the ego is no follower on the route it is
     on; `leaving` maps the objects predicted to change route to the route they
     leave, where they are no followers at a later firing.
+    A follower that could itself have changed lanes by the firing (`may_leave`)
+    may be gone: then the criterion is also judged on the one behind it.
     Returns (lane index, step) or None.
     """
     if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
@@ -318,22 +346,76 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
             first = fire
         for lane_index in network.side_lanes(lane_then):
             route = Geometry.route_of(lane_index)
-            if route not in ego_routes or not network.get_lane(lane_index).is_reachable_from(position):
+            # Onto a route the ego uses, or off one: a car leaving the ego's lane turns (its box
+            # reaches further along x) and brakes for its new lane's leader as it goes.
+            if ((route not in ego_routes and Geometry.route_of(lane_then) not in ego_routes)
+                    or not network.get_lane(lane_index).is_reachable_from(position)):
                 continue
-            # Who is no follower on this route at the firing: those predicted to leave it, and the
-            # ego if its plan leaves it (then not even today).
-            ego_gone = ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index)
-            gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
-            _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
-            braking = arrays.follower_braking_at(i, route, t, exclude=gone)
-            if new_rear == ego_i:  # or after the ego's most yielding plan
-                v_e = arrays.speed[ego_i]
-                t_brake = min(t, v_e / ego_braking)
-                x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
-                braking = max(braking, arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
-                                                     arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i]))
-            elif fire == first:
-                braking = max(braking, arrays.idm(new_rear, i))
-            if braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
+                                   today=fire == first):
                 return lane_index, fire
     return None
+
+
+def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
+                           ego_routes: set[int], predicted_lane, switch: int, ego_braking: float = 6.0,
+                           ego_leaves: bool = False, leaving: dict | None = None):
+    """A further change, off the lane a predicted change leads to, that a later MOBIL firing could choose.
+
+    The model holds one lane change per neighbour; a car that merges off the
+    merge lane may change again, towards the ego, at its next firing (once it is
+    on its new lane, `change_lane_policy` decides again). The next firing after
+    `switch` is taken as the car's first one on its new lane. MOBIL's safety
+    criterion is judged as in `possible_cut_in`. Returns (lane index, step) or None.
+    """
+    if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
+        return None
+    if tuple(predicted_lane) == tuple(vehicle.lane_index) or Geometry.route_of(predicted_lane) == RAMP:
+        return None
+    later = [m for m in mobil_firings(vehicle, dt, n_steps) if m > switch]
+    if not later:
+        return None
+    fire = later[0]
+    origin = Geometry.route_of(vehicle.lane_index)
+    for lane_index in network.side_lanes(tuple(predicted_lane)):  # through lanes: side by side to the end
+        route = Geometry.route_of(lane_index)
+        if route not in ego_routes or route == origin:
+            continue
+        if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
+                               today=False):
+            return lane_index, fire
+    return None
+
+
+def may_leave(vehicle, before: int, dt: float) -> bool:
+    """Whether a vehicle could have left its lane before step `before`: changing lanes, or a MOBIL firing by then."""
+    if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
+        return False
+    if changing_lanes(vehicle):
+        return True
+    network = vehicle.road.network
+    return abs(vehicle.speed) >= 1 and any(network.side_lanes(lane_at(vehicle, network, m * dt)[0])
+                                           for m in mobil_firings(vehicle, dt, before))
+
+
+def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: int, dt: float, ego_i: int,
+                        ego_braking: float, ego_leaves: bool, leaving: dict | None, today: bool) -> bool:
+    """Whether MOBIL's safety criterion for i's change onto `route` at step `fire` could pass (see possible_cut_in)."""
+    t = fire * dt
+    # Who is no follower on this route at the firing: those predicted to leave it, and the
+    # ego if its plan leaves it (then not even today).
+    ego_gone = ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index)
+    gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
+    _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
+    rear_then, braking = arrays.follower_at(i, route, t, exclude=gone)
+    if rear_then is not None and rear_then != ego_i and may_leave(arrays.objects[rear_then], fire, dt):
+        braking = max(braking, arrays.follower_at(i, route, t, exclude=gone + [rear_then])[1])
+    if new_rear == ego_i:  # or after the ego's most yielding plan
+        v_e = arrays.speed[ego_i]
+        t_brake = min(t, v_e / ego_braking)
+        x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
+        braking = max(braking, arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                             arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i]))
+    elif today:
+        braking = max(braking, arrays.idm(new_rear, i))
+    return braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED

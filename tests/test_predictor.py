@@ -1,5 +1,7 @@
 """The CasADi predictor against highway-env's own models (SPEC §2)."""
 
+import copy
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -8,11 +10,11 @@ import shieldopt
 from shieldopt import scenario
 from shieldopt.fidelity import collect, table
 from shieldopt.compiled import compile_functions
-from shieldopt.model import (Geometry, ModelSpec, build_final, build_rollout, build_sensitivity,
-                             build_step)
+from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
+                             build_rollout, build_sensitivity, build_step, slot_size)
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
-from shieldopt.snapshot import RoadArrays, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_in, predicted_target_lane
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -176,6 +178,88 @@ def test_a_ramp_vehicle_decides_on_the_merge_lane_it_is_about_to_enter(empty_env
     car.timer = car.LANE_CHANGE_DELAY - 1.5 * dt  # fires at step 2, on the ramp, and next at step 17
     target, step = predicted_target_lane(car, arrays, arrays.index(car), network, dt, 15)
     assert tuple(target) == scenario.RAMP_CONVERGING and step == 15  # no decision within 15 steps
+
+
+def neighbour_params(snap, vehicle, branch=None) -> dict:
+    """The model parameters of `vehicle` in the snapshot (or in one version of its branch)."""
+    n = len(snap.neighbours)
+    j = snap.neighbours.index(vehicle)
+    base = len(EGO_PARAMS) + j * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
+    params = snap.params if branch is None else branch
+    return dict(zip(NEIGHBOUR_PARAMS, params[base:base + len(NEIGHBOUR_PARAMS)]))
+
+
+def test_mobil_firings_wait_for_the_segment_switch_within_the_horizon(empty_env):
+    # Within half a length of its segment's end, follow_road moves the car's target to the next
+    # segment at its first act(); MOBIL's timer check then waits until the car is on it.
+    env = empty_env
+    move_ego(env, ("b", "c", 0), 200.0, 25.0)
+    network = env.unwrapped.road.network
+    converging = network.get_lane(scenario.RAMP_CONVERGING)
+    car = place(env, scenario.RAMP_CONVERGING, converging.length - 2.0, 13.0, target_speed=13.0)
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    car.timer = car.LANE_CHANGE_DELAY - 1.5 * dt  # the timer alone would fire at step 2
+    simulated = copy.deepcopy(car, memo={id(network): network, id(env.unwrapped.road): env.unwrapped.road})
+    fired = []
+    for m in range(21):
+        before = simulated.timer
+        simulated.act()
+        if simulated.timer < before:
+            fired.append(m)
+        simulated.step(dt)
+    assert fired[0] == 3  # on the merge lane from step 3
+    assert mobil_firings(car, dt, 21) == fired
+
+
+def test_a_change_is_not_predicted_aborted_for_a_car_that_changes_only_later(empty_env):
+    # change_lane_policy aborts a change when a car heading for the same lane is just ahead. A
+    # stopped car ahead that will retry its merge only at step 5 is not heading there at step 1.
+    env = empty_env
+    move_ego(env, ("b", "c", 0), 0.0, 14.0)
+    merging = place(env, scenario.MERGE_LANE, 30.0, 14.0, target_speed=25.0)
+    stopped = place(env, scenario.MERGE_LANE, 70.0, 0.0, target_speed=25.0)  # 10 m behind the obstacle
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    merging.timer = merging.LANE_CHANGE_DELAY + dt  # decides at step 0
+    stopped.timer = merging.LANE_CHANGE_DELAY - 4.5 * dt  # decides at step 5
+    snap = Predictor(7).snapshot(env)
+    assert neighbour_params(snap, stopped)["switch_step"] == 5
+    assert (neighbour_params(snap, merging)["target_route"], neighbour_params(snap, merging)["switch_step"]) == (LOWER, 0)
+    for _, road, _ in simulate_plan(env, 1, None, 7):
+        pass
+    assert tuple(road.vehicles[env.unwrapped.road.vehicles.index(merging)].target_lane_index) == ("b", "c", 1)
+
+
+def test_a_second_lane_change_towards_the_ego_is_in_the_branch(empty_env):
+    # A car leaving the merge lane may change again, onto the ego's lane, at its next MOBIL firing.
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 0), 0.0, 20.0)
+    ego.target_speed = 20.0
+    car = place(env, scenario.MERGE_LANE, 70.0, 20.0, target_speed=25.0)
+    car.target_lane_index = ("b", "c", 1)  # already changing off the merge lane
+    car.timer = car.LANE_CHANGE_DELAY - 5.5 / env.unwrapped.config["simulation_frequency"]  # fires at step 6
+    snap = Predictor(7).snapshot(env)
+    assert neighbour_params(snap, car)["target_route"] == LOWER
+    second = neighbour_params(snap, car, snap.cut_in_params)
+    assert (second["origin_route"], second["target_route"], second["switch_step"]) == (LOWER, UPPER, 6)
+
+
+@pytest.mark.parametrize("follower_can_leave", [True, False])
+def test_a_follower_that_may_leave_no_longer_blocks_a_possible_cut_in(empty_env, follower_can_leave):
+    # A fast follower on the lower lane vetoes the merge by MOBIL's safety criterion, unless it may
+    # have changed lanes itself by the time the merging car decides.
+    env = empty_env
+    ego = move_ego(env, scenario.MERGE_LANE, 20.0, 12.0)  # behind the merging car, on the ramp
+    car = place(env, scenario.MERGE_LANE, 40.0, 12.0, target_speed=12.0)
+    follower = place(env, ("b", "c", 1), 20.0, 25.0, target_speed=25.0, enable_lane_change=follower_can_leave)
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    car.timer = car.LANE_CHANGE_DELAY - 9.5 * dt  # decides at step 10
+    follower.timer = follower.LANE_CHANGE_DELAY - 4.5 * dt  # decides at step 5
+    geometry = Geometry.from_network(env.unwrapped.road.network)
+    arrays = RoadArrays.of(env.unwrapped.road, geometry)
+    i, ego_i = arrays.index(car), arrays.index(ego)
+    assert arrays.follower_at(i, LOWER, 10 * dt)[0] == arrays.index(follower)
+    cut_in = possible_cut_in(car, arrays, i, env.unwrapped.road.network, dt, 21, ego_i, {RAMP}, car.lane_index)
+    assert (cut_in is not None) == follower_can_leave
 
 
 def test_nan_in_the_state_is_a_clear_error():
