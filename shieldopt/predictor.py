@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, VEHICLE_LENGTH, VEHICLE_WIDTH,
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
                              slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, lane_change_conflict, possible_cut_in, possible_second_change,
@@ -250,15 +250,12 @@ class Predictor:
         """
         current = arrays.target_speed[ego_i]
         speeds = sorted({t[0] for t in ego_targets.values()} - {current})
-        # MOBIL weighs the ego only as a follower, on the neighbour's own or new route.
-        followed = [v for v in neighbours if v is not None
-                    and any(arrays.neighbours(index_of[id(v)], route)[1] == ego_i for route in (UPPER, LOWER, RAMP))]
         alternatives = {}
         try:
             for speed in speeds:
                 arrays.target_speed[ego_i] = speed
-                for v in followed:
-                    if id(v) in alternatives:
+                for v in neighbours:
+                    if v is None or id(v) in alternatives:
                         continue
                     alt = predicted_target_lane(v, arrays, index_of[id(v)], network, self.spec.dt, self.spec.n_steps)
                     if tuple(alt[0]) != tuple(predicted[id(v)][0]):

@@ -35,6 +35,19 @@ def route_centre_y(g: Geometry, x: np.ndarray, route: int) -> np.ndarray:
     return np.where(x < g.sine_x0, g.ramp_y, np.where(x < g.sine_x1, sine, g.merge_y))
 
 
+def centre_y(g: Geometry, x: float, route: int) -> float:
+    """route_centre_y for one point."""
+    if route == UPPER:
+        return g.upper_y
+    if route == LOWER:
+        return g.lower_y
+    if x < g.sine_x0:
+        return g.ramp_y
+    if x < g.sine_x1:
+        return g.sine_mid_y + g.amplitude * math.sin(g.pulsation * (x - g.sine_x0) + g.phase)
+    return g.merge_y
+
+
 def search_window(g: Geometry, x: float, route: int) -> tuple[float, float]:
     """x range of the lane segments `MergeRoad.neighbour_vehicles` searches from x (see predictor)."""
     ext = VEHICLE_LENGTH
@@ -79,10 +92,21 @@ class RoadArrays:
     def __post_init__(self) -> None:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
-        self._on_route = {r: np.abs(self.y - route_centre_y(g, self.x, r)) <= reach for r in (UPPER, LOWER, RAMP)}
-        # Positions never change after construction, so the searches keep; the braking results keep
-        # with the target speeds they were computed for.
-        self._neighbours: dict = {}
+        self._on_route = {r: (np.abs(self.y - route_centre_y(g, self.x, r)) <= reach).tolist()
+                          for r in (UPPER, LOWER, RAMP)}
+        self._x, self._y = self.x.tolist(), self.y.tolist()
+        self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
+        self._vy = (self.speed * np.sin(self.heading)).tolist()
+        # Positions never change after construction, so the searches keep; the followers' braking
+        # keeps with the target speeds it was computed for; MOBIL firings with the vehicle.
+        self._cache: dict = {}
+
+    def firings(self, vehicle, dt: float, n_steps: int) -> list[int]:
+        """mobil_firings, kept: a snapshot asks for each car's several times."""
+        key = ("firings", id(vehicle), dt, n_steps)
+        if key not in self._cache:
+            self._cache[key] = mobil_firings(vehicle, dt, n_steps)
+        return self._cache[key]
 
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)
@@ -90,25 +114,25 @@ class RoadArrays:
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
         key = (i, route, exclude)
-        if key not in self._neighbours:
-            self._neighbours[key] = self._search(i, route, exclude)
-        return self._neighbours[key]
+        if key not in self._cache:
+            self._cache[key] = self._search(i, route, exclude)
+        return self._cache[key]
 
     def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
+        # A plain loop: on a road's 10-30 objects it is several times faster than numpy's masks.
         lo, hi = search_window(self.geometry, self.x[i], route)
-        on = self._on_route[route] & (self.x >= lo) & (self.x < hi)
-        on[i] = False
-        for k in exclude:
-            on[k] = False
-        ahead = on & (self.x >= self.x[i])
-        behind = on & (self.x < self.x[i])
+        xs, on = self._x, self._on_route[route]
+        x_i = xs[i]
         front = rear = None
-        if ahead.any():  # ties go to the later object, as highway-env's `s_v <= s_front` does
-            idx = np.flatnonzero(ahead)
-            front = int(idx[len(idx) - 1 - np.argmin(self.x[idx][::-1])])
-        if behind.any():
-            idx = np.flatnonzero(behind)
-            rear = int(idx[np.argmax(self.x[idx])])
+        x_front = x_rear = 0.0
+        for k, x in enumerate(xs):
+            if not on[k] or k == i or k in exclude or x < lo or x >= hi:
+                continue
+            if x >= x_i:
+                if front is None or x <= x_front:  # ties go to the later object, as highway-env's `s_v <= s_front`
+                    front, x_front = k, x
+            elif rear is None or x > x_rear:
+                rear, x_rear = k, x
         return front, rear
 
     def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
@@ -118,27 +142,31 @@ class RoadArrays:
         follower; the acceleration is 0 behind a static object.
         """
         key = ("follower", i, route, t, tuple(sorted(exclude)), self.target_speed.tobytes())
-        if key not in self._neighbours:
-            self._neighbours[key] = self._follower_at(i, route, t, exclude)
-        return self._neighbours[key]
+        if key not in self._cache:
+            self._cache[key] = self._follower_at(i, route, t, exclude)
+        return self._cache[key]
 
     def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float]:
         g = self.geometry
-        x = self.x + self.speed * np.cos(self.heading) * t
-        y = self.y + self.speed * np.sin(self.heading) * t  # a car finishing a lane change has left by then
-        on_route = np.abs(y - route_centre_y(g, x, route)) <= g.lane_width / 2 + LANE_MARGIN
-        lo, hi = search_window(g, x[i], route)
-        behind = on_route & (x >= lo) & (x < x[i])
-        behind[i] = False
-        behind[list(exclude)] = False
-        if not behind.any():
+        reach = g.lane_width / 2 + LANE_MARGIN
+        x_i = self._x[i] + self._vx[i] * t
+        lo, _ = search_window(g, x_i, route)
+        rear, x_rear = None, 0.0
+        for k, (x0, y0, vx, vy) in enumerate(zip(self._x, self._y, self._vx, self._vy)):
+            if k == i or k in exclude:
+                continue
+            x = x0 + vx * t
+            if x < lo or x >= x_i or (rear is not None and x <= x_rear):
+                continue
+            # On the route by then: a car finishing a lane change has left it.
+            if abs(y0 + vy * t - centre_y(g, x, route)) <= reach:
+                rear, x_rear = k, x
+        if rear is None:
             return None, 0.0
-        idx = np.flatnonzero(behind)
-        rear = int(idx[np.argmax(x[idx])])
         if not self.is_vehicle[rear]:
             return rear, 0.0
         v_front = self.speed[i] * math.cos(self.heading[i] - self.heading[rear])
-        return rear, self.idm_of(self.speed[rear], self.target_speed[rear], x[i] - x[rear], v_front)
+        return rear, self.idm_of(self.speed[rear], self.target_speed[rear], x_i - x_rear, v_front)
 
     def idm(self, i: int | None, front: int | None) -> float:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
@@ -264,13 +292,13 @@ def lane_at(vehicle, network, t: float):
     return scenario.MERGE_LANE, network.get_lane(scenario.MERGE_LANE).position(s - lane.length, 0.0)
 
 
-def first_decision(vehicle, network, dt: float, n_steps: int):
+def first_decision(vehicle, network, dt: float, n_steps: int, firings=None):
     """The first MOBIL firing in the horizon with a side lane to decide on: (step, lane, position), or None.
 
     The timer fires whether or not there is a side lane, so a ramp vehicle's first
     real decision is the first firing after it has entered the merge lane.
     """
-    for fire in mobil_firings(vehicle, dt, n_steps):
+    for fire in mobil_firings(vehicle, dt, n_steps) if firings is None else firings:
         lane_index, position = lane_at(vehicle, network, fire * dt)
         if network.side_lanes(lane_index):
             return fire, lane_index, position
@@ -289,7 +317,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
-    decision = first_decision(vehicle, network, dt, n_steps)
+    decision = first_decision(vehicle, network, dt, n_steps, arrays.firings(vehicle, dt, n_steps))
     if decision is None:
         return vehicle.lane_index, n_steps
     fire, lane_then, position = decision
@@ -332,7 +360,7 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
             or predicted_lane != vehicle.lane_index):
         return None
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
-    firings = [m for m in mobil_firings(vehicle, dt, n_steps) if m > 0]
+    firings = [m for m in arrays.firings(vehicle, dt, n_steps) if m > 0]
     if not firings or abs(vehicle.speed) < 1:
         return None
     # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
@@ -372,7 +400,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
         return None
     if tuple(predicted_lane) == tuple(vehicle.lane_index) or Geometry.route_of(predicted_lane) == RAMP:
         return None
-    later = [m for m in mobil_firings(vehicle, dt, n_steps) if m > switch]
+    later = [m for m in arrays.firings(vehicle, dt, n_steps) if m > switch]
     if not later:
         return None
     fire = later[0]
@@ -387,7 +415,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
     return None
 
 
-def may_leave(vehicle, before: int, dt: float) -> bool:
+def may_leave(vehicle, arrays: RoadArrays, before: int, dt: float) -> bool:
     """Whether a vehicle could have left its lane before step `before`: changing lanes, or a MOBIL firing by then."""
     if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
         return False
@@ -395,7 +423,7 @@ def may_leave(vehicle, before: int, dt: float) -> bool:
         return True
     network = vehicle.road.network
     return abs(vehicle.speed) >= 1 and any(network.side_lanes(lane_at(vehicle, network, m * dt)[0])
-                                           for m in mobil_firings(vehicle, dt, before))
+                                           for m in arrays.firings(vehicle, dt, before))
 
 
 def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: int, dt: float, ego_i: int,
@@ -408,7 +436,7 @@ def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: i
     gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
     _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
     rear_then, braking = arrays.follower_at(i, route, t, exclude=gone)
-    if rear_then is not None and rear_then != ego_i and may_leave(arrays.objects[rear_then], fire, dt):
+    if rear_then is not None and rear_then != ego_i and may_leave(arrays.objects[rear_then], arrays, fire, dt):
         braking = max(braking, arrays.follower_at(i, route, t, exclude=gone + [rear_then])[1])
     if new_rear == ego_i:  # or after the ego's most yielding plan
         v_e = arrays.speed[ego_i]
