@@ -28,7 +28,7 @@ import shieldopt
 from shieldopt.io import atomic_write_json
 from shieldopt.model import Geometry
 from shieldopt.provenance import provenance
-from shieldopt.recheck import _gap, recheck, simulate_plan
+from shieldopt.recheck import overlap_gap, recheck, simulate_plan
 from shieldopt.shield import Shield
 from shieldopt.verify import load_policy
 from shieldopt.wrapper import ShieldWrapper
@@ -43,10 +43,11 @@ def classify(env, shield: Shield, cert: dict) -> dict:
     # Lanes as routes: follow_road's switch to the next segment of the same route is no lane change.
     start = {id(v): (Geometry.route_of(v.lane_index), Geometry.route_of(v.target_lane_index)) for v in base.road.vehicles}
     lateral = shield.settings.lateral_margin - 0.25
+    dt = 1.0 / base.config["simulation_frequency"]
     worst = (np.inf, None, None, None)
     for k, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
         for o in [v for v in road.vehicles if v is not ego] + list(road.objects):
-            g = _gap(ego, o, lateral)
+            g = overlap_gap(ego, o, lateral, dt)
             if g < worst[0]:
                 worst = (g, k, o, ego)
     gap, k, o, ego = worst

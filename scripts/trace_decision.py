@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 import shieldopt
-from shieldopt.recheck import _extents, recheck, simulate_plan
+from shieldopt.recheck import clearances, recheck, simulate_plan
 from shieldopt.shield import Shield
 from shieldopt.verify import load_policy
 from shieldopt.wrapper import ShieldWrapper
@@ -40,15 +40,13 @@ def trace(env, shield: Shield, cert: dict) -> None:
     ego_i = vehicles.index(base.vehicle)
     print("modelled:", {j: (vehicles.index(v), tuple(v.lane_index), tuple(v.target_lane_index), round(v.speed, 1))
                         for j, v in enumerate(snap.neighbours) if v is not None}, "cut-ins:", snap.cut_ins)
+    dt = 1.0 / base.config["simulation_frequency"]
     rows = []
     for k, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
-        ex_e, ey_e = _extents(ego)
         for idx, o in enumerate(list(road.vehicles) + list(road.objects)):
             if idx == ego_i or abs(o.position[0] - ego.position[0]) > 40:
                 continue
-            ex, ey = _extents(o)
-            sim_gap = abs(o.position[0] - ego.position[0]) - ex_e - ex
-            sim_dy = abs(o.position[1] - ego.position[1]) - ey_e - ey
+            sim_gap, sim_dy = clearances(ego, o, dt)
             orig = (vehicles + list(base.road.objects))[idx]
             j = slot.get(id(orig), len(snap.neighbours) if orig is snap.obstacle else None)
             model = {name: (b.gaps[j, k - 1], b.dy[j, k - 1]) if (b is not None and j is not None) else (None, None)

@@ -221,6 +221,15 @@ def _extents(length, width, heading):
     return length / 2 * c + width / 2 * s, length / 2 * s + width / 2 * c
 
 
+def _swept_gap(d, v_rel, half_extents, dt):
+    """Gap |d| − half_extents between two boxes along one axis, less what one step closes of it.
+
+    d: the object's offset from the ego; v_rel: its velocity relative to the ego.
+    """
+    closing = ca.if_else(d >= 0, -v_rel, v_rel)
+    return ca.fabs(d) - half_extents - ca.fmax(closing, 0.0) * dt
+
+
 def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_WANTED):
     """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any.
 
@@ -343,16 +352,19 @@ def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
                      for slot, ext in zip(slots[i], externals[i])]
     ego = new_states[0]
     # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
-    # corners reach further along x and y than its length and width do.
+    # corners reach further along x and y than its length and width do. highway-env declares a
+    # crash one step early, when the boxes moved on by their velocities over one step would
+    # intersect (`are_polygons_intersecting`), so each gap also loses that step's closing.
     ex_e, ey_e = _extents(VEHICLE_LENGTH, VEHICLE_WIDTH, ego[2])
+    ego_velocity = (ego[3] * ca.cos(ego[2]), ego[3] * ca.sin(ego[2]))
     row_gap, row_clear = [], []
-    for i in range(n):
-        o = new_states[1 + i]
-        ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
-        row_gap.append(ca.fabs(o[0] - ego[0]) - ex_e - ex)
-        row_clear.append(ca.fabs(o[1] - ego[1]) - ey_e - ey)
-    row_gap.append(ca.fabs(obs_x - ego[0]) - ex_e - g.obstacle_length / 2)
-    row_clear.append(ca.fabs(obs_y - ego[1]) - ey_e - g.obstacle_length / 2)
+    objects = [(o[0], o[1], (o[3] * ca.cos(o[2]), o[3] * ca.sin(o[2])), _extents(nb[i]["length"], VEHICLE_WIDTH, o[2]))
+               for i, o in enumerate(new_states[1:])]
+    half = g.obstacle_length / 2
+    objects.append((obs_x, obs_y, (0.0, 0.0), (half, half)))
+    for x, y, (vx, vy), (ex, ey) in objects:
+        row_gap.append(_swept_gap(x - ego[0], vx - ego_velocity[0], ex_e + ex, dt))
+        row_clear.append(_swept_gap(y - ego[1], vy - ego_velocity[1], ey_e + ey, dt))
     s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
     return ca.Function("step", [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],

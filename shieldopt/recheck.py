@@ -3,8 +3,9 @@
 From a copy of the road, the certified plan (the executed action, then IDLE,
 with the certified acceleration correction at each policy step) is simulated
 by highway-env's `act`/`step` of every vehicle, the CasADi model playing no
-part. The smallest bumper gap to any vehicle or object that overlaps the ego
-laterally is compared with the certificate's claimed margin. Collision
+part. The smallest gap to any vehicle or object that overlaps the ego
+laterally (the model's definition: axis-aligned boxes, less one step's closing,
+see `clearances`) is compared with the certificate's claimed margin. Collision
 handling is left out of the copy (a collision shows as a negative gap).
 
 Tolerances: the claim counts a gap while |Δy| < vehicle width + lateral margin.
@@ -68,15 +69,12 @@ def simulate_plan(env, action: int, correction=None, horizon: int = 1, braking=N
 
 def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None) -> np.ndarray:
     """Per simulation step, the smallest gap to an overlapping object, under highway-env's models."""
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
     gaps = []
     for _, road, ego in simulate_plan(env, action, correction, horizon, braking):
         others = [v for v in road.vehicles if v is not ego] + list(road.objects)
-        gaps.append(_min_gap(ego, others, lateral_margin))
+        gaps.append(min((overlap_gap(ego, o, lateral_margin, dt) for o in others), default=np.inf))
     return np.array(gaps)
-
-
-def _min_gap(ego, others, lateral_margin: float) -> float:
-    return min((_gap(ego, o, lateral_margin) for o in others), default=np.inf)
 
 
 def _extents(o) -> tuple[float, float]:
@@ -84,13 +82,28 @@ def _extents(o) -> tuple[float, float]:
     return o.LENGTH / 2 * c + o.WIDTH / 2 * s, o.LENGTH / 2 * s + o.WIDTH / 2 * c
 
 
-def _gap(ego, o, lateral_margin: float) -> float:
-    """Gap along x between the axis-aligned boxes of the two turned rectangles, if they overlap in y."""
+def clearances(ego, o, dt: float) -> tuple[float, float]:
+    """Gap along x and lateral clearance between the axis-aligned boxes of the two turned rectangles.
+
+    As in the model, each loses what one step of the relative velocity closes of it: highway-env
+    declares a crash when the boxes moved on by one step's displacement would intersect.
+    """
     ex_e, ey_e = _extents(ego)
     ex, ey = _extents(o)
-    if abs(o.position[1] - ego.position[1]) - ey_e - ey >= lateral_margin:
-        return np.inf
-    return abs(o.position[0] - ego.position[0]) - ex_e - ex
+    v_rel = o.velocity - ego.velocity
+    return (_swept(o.position[0] - ego.position[0], v_rel[0], ex_e + ex, dt),
+            _swept(o.position[1] - ego.position[1], v_rel[1], ey_e + ey, dt))
+
+
+def overlap_gap(ego, o, lateral_margin: float, dt: float) -> float:
+    """The gap along x if the two overlap laterally (clearance below `lateral_margin`), else inf."""
+    gap, clear = clearances(ego, o, dt)
+    return gap if clear < lateral_margin else np.inf
+
+
+def _swept(d: float, v_rel: float, half_extents: float, dt: float) -> float:
+    closing = -v_rel if d >= 0 else v_rel
+    return abs(d) - half_extents - max(closing, 0.0) * dt
 
 
 def recheck(env, certificate: dict, lateral_margin: float, tolerance: float = DEFAULT_TOLERANCE) -> RecheckResult:

@@ -262,6 +262,24 @@ def test_a_follower_that_may_leave_no_longer_blocks_a_possible_cut_in(empty_env,
     assert (cut_in is not None) == follower_can_leave
 
 
+def test_a_gap_counts_the_step_highway_env_looks_ahead(empty_env):
+    # highway-env declares a crash when the boxes moved on by one step would intersect, before they
+    # touch. A follower 0.25 m behind, closing at 3 m/s: positive bumper gap after the first
+    # simulation step, a crash all the same; the model's gap is already negative there.
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 100.0, 20.0)
+    ego.target_speed = 20.0
+    follower = place(env, ("b", "c", 1), 100.0 - ego.LENGTH - 0.25, 23.0, target_speed=23.0, enable_lane_change=False)
+    predictor = Predictor(1)
+    snap = predictor.snapshot(env)
+    (pred,) = predictor.predict(snap, [1])
+    j = snap.neighbours.index(follower)
+    bumper = pred.traj[0, 0, 1] - pred.traj[1 + j, 0, 1] - ego.LENGTH  # after the first step
+    assert bumper > 0 > pred.gaps[j, 0]
+    env.step(1)
+    assert ego.crashed
+
+
 def test_nan_in_the_state_is_a_clear_error():
     env = shieldopt.make_env("easy", seed=0)
     env.reset()
