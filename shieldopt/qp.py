@@ -8,7 +8,7 @@ For one candidate action, with z = [u_0 .. u_{T-1}, t]:
                 t ≤ t_cap
                 ∇s_j·u ≥ ∇s_j·ū − s_j(ū)                     terminal safe-stop rows, one per object
 
-linearised at ū. Rows that do not apply (no lateral overlap, not a leader)
+linearised at ū. Rows that do not apply (no lateral overlap, no terminal condition)
 are switched off through infinite bounds, so the sparsity pattern never
 changes: OSQP is set up once and then only `update`d and warm-started.
 """
@@ -64,7 +64,7 @@ class MarginQP:
         self.solver.setup(P, q, A, -np.full(n_rows, INF), np.full(n_rows, INF), **settings)
         self._dense = np.zeros((n_rows, nz))
 
-    def solve(self, gaps, jac_gaps, active, a_lin, jac_a, a_lo, a_hi, t_cap, slack, jac_slack, leaders,
+    def solve(self, gaps, jac_gaps, active, a_lin, jac_a, a_lo, a_hi, t_cap, slack, jac_slack, constrained,
               u_lin) -> QPResult:
         """Update the program at the linearisation point ū = `u_lin` and solve it."""
         T = self.T
@@ -92,7 +92,7 @@ class MarginQP:
 
         s = self.rows["term"]
         dense[s, :T] = jac_slack
-        lo[s] = np.where(leaders, jac_slack @ u_lin - slack, -INF)
+        lo[s] = np.where(constrained, jac_slack @ u_lin - slack, -INF)
 
         values = dense[self._rows_idx, self._cols_idx]
         if not (np.all(np.isfinite(values)) and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):

@@ -48,6 +48,7 @@ class ShieldSettings:
     a_min: float = -6.0  # lowest total ego acceleration; also the fallback braking [m/s²]
     a_max: float = 3.0  # highest total ego acceleration a correction may ask for [m/s²]
     leader_braking: float = 6.0  # braking a leader is assumed capable of, b_j [m/s²]
+    follower_braking: float = 6.0  # braking a follower the ego moves in front of is assumed capable of [m/s²]
     sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
     backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
     tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
@@ -60,6 +61,7 @@ class ShieldSettings:
             "d_min": math.isfinite(self.d_min), "lateral_margin": self.lateral_margin >= 0,
             "t_cap": self.t_cap > self.d_min, "epsilon": self.epsilon > 0,
             "a_min": self.a_min < 0, "a_max": self.a_max > 0, "leader_braking": self.leader_braking > 0,
+            "follower_braking": self.follower_braking > 0,
             "sqp_iterations": self.sqp_iterations >= 1, "backoff": self.backoff >= 0, "tie_tolerance": self.tie_tolerance >= 0,
             "osqp_max_iter": self.osqp_max_iter >= 1, "osqp_eps": self.osqp_eps > 0,
         }
@@ -98,7 +100,7 @@ class _Assessment:
     first_violation: int | None
     terminal_ok: bool
     overlap: np.ndarray
-    leaders: np.ndarray
+    constrained: np.ndarray  # the objects the terminal condition applies to
     slack: np.ndarray
     gaps: np.ndarray  # per object and step, the worst over the branches [m]
     jac_gaps: np.ndarray | None  # their Jacobians with respect to u
@@ -161,7 +163,7 @@ class Shield:
         s = self.settings
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
-        slack, leaders = self.terminal_slack(pred, overlap)
+        slack, constrained = self.terminal_slack(pred, overlap)
         if pred.cut_in is not None:
             b = pred.cut_in
             b_overlap = b.dy < s.lateral_margin
@@ -169,9 +171,10 @@ class Shield:
             gaps = np.where(use_b, b.gaps, gaps)
             if jac is not None:
                 jac = np.where(use_b[..., None], b.jac_gaps, jac)
-            b_slack, b_leaders = self.terminal_slack(b, b_overlap)
-            slack = np.where(leaders & b_leaders, np.minimum(slack, b_slack), np.where(b_leaders, b_slack, slack))
-            leaders = leaders | b_leaders
+            b_slack, b_constrained = self.terminal_slack(b, b_overlap)
+            slack = np.where(constrained & b_constrained, np.minimum(slack, b_slack),
+                             np.where(b_constrained, b_slack, slack))
+            constrained = constrained | b_constrained
             overlap = overlap | b_overlap
         masked = np.where(overlap, gaps, np.inf)
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
@@ -185,24 +188,32 @@ class Shield:
         binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
         violations = np.flatnonzero((masked < s.d_min).any(axis=0))
         first = int(violations[0]) + 1 if violations.size else None
-        terminal_ok = bool(np.all(slack[leaders] >= -1e-6))
-        return _Assessment(margin, binding, first, terminal_ok, overlap, leaders, slack, gaps, jac)
+        terminal_ok = bool(np.all(slack[constrained] >= -1e-6))
+        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
-        """RSS-style slack gap_T − (v_e²/2b_e − v_j²/2b_j) per object, and which objects are leaders.
+        """RSS-style slack per object at the end of the horizon, and which objects it constrains.
 
-        A leader is ahead at the end of the horizon and either still overlaps the
-        ego laterally or lies on the ego's target lane.
+        Objects near the ego at the end (still overlapping it laterally, or on its target lane):
+        * a leader (ahead) must leave the ego room to stop behind it:
+          gap_T − (v_e²/2b_e − v_j²/2b_j);
+        * a follower that the ego has moved in front of (behind, and not overlapping at the
+          start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e).
+          A follower already behind on the ego's lane is IDM's business, as on any road.
         """
         s = self.settings
         v_e = pred.terminal[0]
         v_j = pred.terminal[2::2]
         dx = pred.terminal[3::2]
         width = VEHICLE_WIDTH + s.lateral_margin
-        leaders = (dx > 0) & (overlap[:, -1] | (np.abs(pred.dy_target) < width))
+        near = overlap[:, -1] | (np.abs(pred.dy_target) < width)
+        leaders = (dx > 0) & near
+        followers = (dx < 0) & near & ~overlap[:, 0]
         b_e = -s.a_min
-        slack = pred.gaps[:, -1] - (v_e ** 2 / (2 * b_e) - v_j ** 2 / (2 * s.leader_braking))
-        return slack, leaders
+        gap_t = pred.gaps[:, -1]
+        slack = np.where(dx > 0, gap_t - (v_e ** 2 / (2 * b_e) - v_j ** 2 / (2 * s.leader_braking)),
+                         gap_t - (v_j ** 2 / (2 * s.follower_braking) - v_e ** 2 / (2 * b_e)))
+        return slack, leaders | followers
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,
@@ -279,15 +290,17 @@ class Shield:
             solved = []
             for c in live:
                 p, a = preds[c], current[c]
-                # Terminal slack gap_T − v_e²/(2 b_e) + v_j²/(2 b_j), leaders held on their paths.
-                jac_slack = a.jac_gaps[:, -1, :] - (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
+                # Terminal slack (terminal_slack), the others held on their paths: the ego's final
+                # speed enters with a minus sign for a leader, a plus sign for a follower.
+                side = np.sign(p.terminal[3::2])[:, None]
+                jac_slack = a.jac_gaps[:, -1, :] - side * (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
                 # The QP sees the gaps at the end of each policy step and the acceleration at its
                 # start; the nonlinear re-check below covers every simulation step.
                 ends, starts = slice(per - 1, None, per), slice(0, None, per)
                 qp = self._qp(actions[c]).solve(
                     gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
                     a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[c][starts], a_hi=a_hi[c][starts],
-                    t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, leaders=a.leaders,
+                    t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
                     u_lin=u_lin[:, c])
                 r = results[c]
                 r.iterations += qp.iterations

@@ -123,7 +123,7 @@ def test_qp_matches_a_brute_force_grid_search(seed):
     lo, hi = np.full(T, -4.0), np.full(T, 3.0)
     qp = MarginQP(T, J, T, eps, dict(verbose=False, polishing=True, eps_abs=1e-7, eps_rel=1e-7, max_iter=20000))
     res = qp.solve(gaps=gaps, jac_gaps=jac, active=active, a_lin=np.zeros(T), jac_a=np.eye(T), a_lo=lo, a_hi=hi,
-                   t_cap=t_cap, slack=np.zeros(J), jac_slack=np.zeros((J, T)), leaders=np.zeros(J, bool),
+                   t_cap=t_cap, slack=np.zeros(J), jac_slack=np.zeros((J, T)), constrained=np.zeros(J, bool),
                    u_lin=np.zeros(T))
     assert res.status == "solved"
     rows = (gaps.reshape(-1), jac.reshape(-1, T))
@@ -214,3 +214,22 @@ def test_certificates_bound_the_unmodelled_vehicles(envelope, monkeypatch):
         assert not any(verdicts)
     else:
         assert sum(verdicts) > 5
+
+
+@pytest.mark.parametrize("follower_behind, terminal_ok", [(40.0, False), (120.0, True)])
+def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follower_behind, terminal_ok):
+    # Slow ego moving into the upper lane in front of a faster car: at the end of the horizon the
+    # car must be able to stop behind the ego braking hard (it was not behind the ego at the start).
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 100.0, 5.0)
+    ego.target_speed = 5.0
+    follower = place(env, ("b", "c", 0), 100.0 - follower_behind, 25.0, target_speed=25.0,
+                     enable_lane_change=False)
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    (pred,) = shield.predictor.predict(snap, [0])  # LANE_LEFT
+    assessment = shield.assess(pred)
+    j = snap.neighbours.index(follower)
+    assert assessment.constrained[j] and assessment.margin > 0  # no predicted contact either way
+    assert assessment.terminal_ok == terminal_ok
