@@ -302,7 +302,7 @@ class Predictor:
         standstill = v.standstill_changing_off(changing_off) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
         block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill)
         for r, route in enumerate((origin, target)):
-            front, _ = arrays.neighbours(i, route, exclude=(ego_i,))
+            front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]
             if front is None:
                 continue

@@ -135,6 +135,30 @@ class RoadArrays:
                 rear, x_rear = k, x
         return front, rear
 
+    def leader_on(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> int | None:
+        """i's leader on `route` as MergeRoad finds it, or a nearer car ahead already changing onto it.
+
+        A car changing lanes becomes a leader on its new lane once it is within a metre of it;
+        counting it from the start keeps an unmodelled one (the model's leader slots are fixed
+        at the start) from being missed.
+        """
+        front, _ = self.neighbours(i, route, exclude)
+        for k in self.merging_onto(route):
+            if (k != i and k not in exclude and self._x[k] >= self._x[i]
+                    and (front is None or self._x[k] < self._x[front])):
+                front = k
+        return front
+
+    def merging_onto(self, route: int) -> list[int]:
+        """Indices of the vehicles changing lanes onto `route` from another route."""
+        key = ("merging", route)
+        if key not in self._cache:
+            self._cache[key] = [k for k, o in enumerate(self.objects)
+                                if isinstance(o, ControlledVehicle) and changing_lanes(o)
+                                and Geometry.route_of(o.target_lane_index) == route
+                                and Geometry.route_of(o.lane_index) != route]
+        return self._cache[key]
+
     def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
         """i's follower on `route` and its IDM acceleration behind i, with everyone at constant speed for t s.
 

@@ -280,6 +280,29 @@ def test_a_gap_counts_the_step_highway_env_looks_ahead(empty_env):
     assert ego.crashed
 
 
+def test_an_unmodelled_car_merging_ahead_is_a_leader_of_the_modelled_car_behind_it(empty_env):
+    # One modelled neighbour: the car ahead of the ego. An unmodelled car, slow, changing from the
+    # merge lane into their lane ahead of it becomes its leader a few steps on; the model counts
+    # it from the start, so the modelled car brakes in the prediction too.
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 10.0, 8.0)
+    ahead = place(env, ("b", "c", 1), 20.0, 8.0, target_speed=25.0, enable_lane_change=False)
+    merging = place(env, scenario.MERGE_LANE, 45.0, 1.3, target_speed=25.0)
+    merging.target_lane_index = ("b", "c", 1)
+    predictor = Predictor(7, n_neighbours=1)
+    snap = predictor.snapshot(env)
+    assert snap.neighbours == [ahead]
+    (pred,) = predictor.predict(snap, [1])
+    i = env.unwrapped.road.vehicles.index(ahead)
+    for _, road, _ in simulate_plan(env, 1, None, 7):
+        pass
+    simulated = road.vehicles[i]
+    assert simulated.speed < 7.0  # it did brake for the merging car (free, it would speed up)
+    # Counted from the start, the merging car makes the model brake earlier than highway-env: the
+    # car ahead ends nearer the ego than it does, never further (without it, 1.9 m further).
+    assert pred.traj[1, 0, -1] <= simulated.position[0]
+
+
 def test_nan_in_the_state_is_a_clear_error():
     env = shieldopt.make_env("easy", seed=0)
     env.reset()
