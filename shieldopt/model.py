@@ -396,7 +396,7 @@ def external_indices(n: int) -> list[int]:
     for i in range(n):
         for r in range(2):
             slot = n_ego + i * (n_nb + 2 * n_slot) + n_nb + r * n_slot
-            idx += [slot + n + 2, slot + n + 3]  # external_x, external_speed
+            idx += [slot + n + 1 + SLOT_PARAMS.index(name) for name in ("external_x", "external_speed")]
     return idx
 
 

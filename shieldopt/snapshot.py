@@ -26,17 +26,8 @@ from shieldopt.model import (IDM_COMFORT_ACC_MAX, IDM_COMFORT_ACC_MIN, IDM_DELTA
                                  Geometry)
 
 
-def route_centre_y(g: Geometry, x: np.ndarray, route: int) -> np.ndarray:
-    if route == UPPER:
-        return np.full_like(x, g.upper_y)
-    if route == LOWER:
-        return np.full_like(x, g.lower_y)
-    sine = g.sine_mid_y + g.amplitude * np.sin(g.pulsation * (x - g.sine_x0) + g.phase)
-    return np.where(x < g.sine_x0, g.ramp_y, np.where(x < g.sine_x1, sine, g.merge_y))
-
-
 def centre_y(g: Geometry, x: float, route: int) -> float:
-    """route_centre_y for one point."""
+    """The centreline's y of `route` at x."""
     if route == UPPER:
         return g.upper_y
     if route == LOWER:
@@ -92,9 +83,9 @@ class RoadArrays:
     def __post_init__(self) -> None:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
-        self._on_route = {r: (np.abs(self.y - route_centre_y(g, self.x, r)) <= reach).tolist()
-                          for r in (UPPER, LOWER, RAMP)}
         self._x, self._y = self.x.tolist(), self.y.tolist()
+        self._on_route = {r: [abs(y - centre_y(g, x, r)) <= reach for x, y in zip(self._x, self._y)]
+                          for r in (UPPER, LOWER, RAMP)}
         self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
         self._vy = (self.speed * np.sin(self.heading)).tolist()
         # Positions never change after construction, so the searches keep; the followers' braking
@@ -316,13 +307,13 @@ def lane_at(vehicle, network, t: float):
     return scenario.MERGE_LANE, network.get_lane(scenario.MERGE_LANE).position(s - lane.length, 0.0)
 
 
-def first_decision(vehicle, network, dt: float, n_steps: int, firings=None):
+def first_decision(vehicle, network, dt: float, firings: list[int]):
     """The first MOBIL firing in the horizon with a side lane to decide on: (step, lane, position), or None.
 
     The timer fires whether or not there is a side lane, so a ramp vehicle's first
     real decision is the first firing after it has entered the merge lane.
     """
-    for fire in mobil_firings(vehicle, dt, n_steps) if firings is None else firings:
+    for fire in firings:  # mobil_firings
         lane_index, position = lane_at(vehicle, network, fire * dt)
         if network.side_lanes(lane_index):
             return fire, lane_index, position
@@ -341,7 +332,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
-    decision = first_decision(vehicle, network, dt, n_steps, arrays.firings(vehicle, dt, n_steps))
+    decision = first_decision(vehicle, network, dt, arrays.firings(vehicle, dt, n_steps))
     if decision is None:
         return vehicle.lane_index, n_steps
     fire, lane_then, position = decision
