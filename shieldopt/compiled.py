@@ -1,8 +1,8 @@
 """C code generation for the model's CasADi functions, compiled once and cached on disk.
 
-CasADi's virtual machine evaluates the roll-out's step at about 3 ns per
-instruction; the same function compiled by the system C compiler is 4-5 times
-faster and gives bit-identical results. The shared library is named by the
+Compiled by the system C compiler, the roll-out runs several times faster than
+in CasADi's virtual machine (`benchmarks/bench_model.py` measures it) and gives
+bit-identical results. The shared library is named by the
 hash of its C source, so a changed model compiles afresh and an unchanged one
 is loaded from the cache (a few seconds the first time, nothing after).
 

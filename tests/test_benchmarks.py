@@ -28,6 +28,15 @@ def test_bench_shield_prints_json():
     assert result["step_cost_T7"]["optimisation"]["ratio_p50"] > 0
 
 
+def test_bench_model_prints_json():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_model.py"), "--states", "4", "--json"],
+                         capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    for k in ("columns_1", "columns_10"):
+        assert result["rollout"][k]["compiled_ms"] > 0 and result["rollout"][k]["vm_ms"] > 0
+    assert result["snapshot_ms_p50"] > 0
+
+
 def test_bench_training_prints_json():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--steps", "40",
                           "--repeats", "1", "--json"], capture_output=True, text=True, check=True)
