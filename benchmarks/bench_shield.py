@@ -2,12 +2,16 @@
 
     python benchmarks/bench_shield.py [--states N] [--steps N] [--json] [--out FILE]
 
-States are sampled from hard-mode episodes of the random policy and copied;
-every (shield, horizon) decides on the same copies, in rotating order. Three
-figures per configuration: the latency of a decision as the wrapper makes it
-(the proposed action first, more work only when needed), the latency when all
-5 candidates go through the QP, and, at T_n = 7, the cost of a shielded env
-step against an unshielded one on the same episodes.
+States are sampled from hard-mode episodes of the random policy, two ways:
+run under the optimisation shield (T_n = 7), the states a shield meets in use,
+and run unshielded, a harder set (76 of 100 such hard episodes end in a crash,
+results/shield/safety.md), where most proposals need the QP. Every
+(shield, horizon) decides on the same copies, in rotating order, each proposing
+the random action the episode took. Per set and configuration: the latency of
+a decision as the wrapper makes it (the proposed action first, more work only
+when needed) and the latency when all 5 candidates go through the QP; and, at
+T_n = 7, the cost of a shielded env step against an unshielded one on the same
+episodes.
 """
 
 from __future__ import annotations
@@ -28,8 +32,11 @@ from shieldopt.shield import ACTIONS, Shield
 from shieldopt.wrapper import ShieldWrapper
 
 
-def sample_states(n: int, seed: int) -> list[tuple]:
+def sample_states(n: int, seed: int, shielded: bool = False) -> list[tuple]:
+    """n (env copy, random action) pairs from hard-mode episodes, run with or without the shield."""
     env = shieldopt.make_env("hard", seed=seed)
+    if shielded:
+        env = ShieldWrapper(env, Shield("optimisation", 7))
     rng = np.random.default_rng(seed)
     env.reset()
     states = []
@@ -106,10 +113,10 @@ def main(argv=None) -> int:
     configs = [(kind, h) for kind in ("heuristic", "optimisation") for h in (3, 7, 9)]
     for kind, h in configs:  # build the CasADi functions before timing anything
         Shield(kind, h).certify_action(*sample_states(1, args.seed)[0])
-    states = sample_states(args.states, args.seed)
+    sets = {name: sample_states(args.states, args.seed, shielded=name == "shielded") for name in ("shielded", "unshielded")}
     result = {
-        "states": len(states), "neighbours": 5, "candidates": 5,
-        "latency": bench_decisions(states, configs),
+        "states": args.states, "neighbours": 5, "candidates": 5,
+        "latency": {f"{name}_states": bench_decisions(states, configs) for name, states in sets.items()},
         "step_cost_T7": {kind: bench_step_cost(args.steps, args.seed, kind, 7) for kind in ("heuristic", "optimisation")},
         "provenance": provenance(),
     }
@@ -118,10 +125,12 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        for key, r in result["latency"].items():
-            extra = (f", all 5 candidates through the QP {r['all_candidates_qp_ms_p50']:.2f}/"
-                     f"{r['all_candidates_qp_ms_p99']:.2f} ms" if "all_candidates_qp_ms_p50" in r else "")
-            print(f"{key:>16}: decision p50 {r['decision_ms_p50']:.2f} ms, p99 {r['decision_ms_p99']:.2f} ms{extra}")
+        for name, latency in result["latency"].items():
+            print(name)
+            for key, r in latency.items():
+                extra = (f", all 5 candidates through the QP {r['all_candidates_qp_ms_p50']:.2f}/"
+                         f"{r['all_candidates_qp_ms_p99']:.2f} ms" if "all_candidates_qp_ms_p50" in r else "")
+                print(f"{key:>16}: decision p50 {r['decision_ms_p50']:.2f} ms, p99 {r['decision_ms_p99']:.2f} ms{extra}")
         for kind, r in result["step_cost_T7"].items():
             print(f"{kind:>16}: shielded/unshielded step at T_n=7: {r['ratio_p50']:.2f}x (p50), {r['ratio_mean']:.2f}x (mean)")
     return 0

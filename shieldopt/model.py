@@ -480,10 +480,11 @@ class Functions:
 @lru_cache(maxsize=16)
 def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
     """Build (once per process and configuration) the roll-out and the ego sensitivities."""
-    # Two libraries: the step does not depend on the horizon, so every T_n shares its compilation.
-    step, final = compile_functions([build_step(spec, geometry), build_final(spec, geometry)])
+    # The whole roll-out loop in C, not only its step: CasADi's virtual machine would otherwise
+    # run the loop around the compiled step, at a cost per call.
+    (rollout,) = compile_functions([build_rollout(spec, build_step(spec, geometry), build_final(spec, geometry))])
     (sensitivity,) = compile_functions([build_sensitivity(spec, geometry)])
-    return Functions(build_rollout(spec, step, final), sensitivity, {})
+    return Functions(rollout, sensitivity, {})
 
 
 class BufferedFunction:
@@ -545,21 +546,21 @@ def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
             for c in range(k)]
 
 
-def attach_sensitivities(preds: list[Prediction], outs, t: int) -> None:
+def attach_sensitivities(preds: list[Prediction], outs, t: int, columns: list[int] | None = None) -> None:
     """Gap Jacobians from the ego sensitivities: d gap/du = −s·dx_e/du, s the side the object starts on.
 
+    `columns` (default 0, 1, ...) are the columns of `outs` that belong to `preds`.
     The side is taken at the start, not along the roll-out: where the nominal
     roll-out drives through an object, the gap must grow by staying behind (or
     ahead of) it, not by going further through. The certified margins come from
     the nonlinear re-check, so this only steers the search.
     """
     jx, ja, jv = (np.asarray(o) for o in outs[3:])
-    for c, p in enumerate(preds):
+    for c, p in zip(range(len(preds)) if columns is None else columns, preds):  # column c of `outs`
         dx_du = jx[:, c * t:(c + 1) * t]  # (M, T)
-        start_side = np.sign(p.traj[1:, 0, 0] - p.traj[0, 0, 0])  # (N,) neighbours
-        sign = np.repeat(start_side[:, None], dx_du.shape[0], axis=1)
-        obstacle_sign = np.sign(p.terminal[-1])
-        signs = np.vstack([sign, np.full((1, sign.shape[1]), obstacle_sign)])
-        p.jac_gaps = -signs[:, :, None] * dx_du[None, :, :]
+        signs = np.empty(p.traj.shape[0])  # the neighbours' sides, then the obstacle's
+        signs[:-1] = np.sign(p.traj[1:, 0, 0] - p.traj[0, 0, 0])
+        signs[-1] = np.sign(p.terminal[-1])
+        p.jac_gaps = -signs[:, None, None] * dx_du[None, :, :]
         p.jac_a = ja[:, c * t:(c + 1) * t]
         p.jac_v_ego = jv[:, c * t:(c + 1) * t].reshape(-1)

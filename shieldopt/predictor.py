@@ -9,7 +9,8 @@ for a batch of candidate actions and acceleration corrections in one call.
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,32 +41,50 @@ class Snapshot:
     ego_targets: dict[int, tuple[float, int, tuple]]  # action -> (target speed, route, target lane)
     digest: str  # hash of the inputs, for certificates
     ego_route: int  # the route the ego is on
-    # The same, with every possible cut-in made and every lane change still to be decided undone
-    # (None if there is neither): the branch whose gaps count where they are worse. One version
-    # for the candidates that keep the ego's route, one for those that leave it.
-    cut_in_params: np.ndarray | None = None
-    cut_in_params_leaving: np.ndarray | None = None
-    cut_ins: list = None  # indices of the neighbours that either version changes
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
     # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
     unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # The cut-in branch, built on first use: the nominal path needs one version at most.
+    branch_builder: object = None  # ego_leaves -> (params or None, indices of the neighbours it changes)
+    _branches: dict = field(default_factory=dict)
+
+    def branch(self, ego_leaves: bool) -> tuple[np.ndarray | None, list[int]]:
+        """The model's inputs with every possible cut-in made and every lane change still to be
+        decided undone (None if there is neither): the branch whose gaps count where they are
+        worse. One version for the candidates that keep the ego's route (`ego_leaves` False),
+        one for those that leave it."""
+        if ego_leaves not in self._branches:
+            self._branches[ego_leaves] = self.branch_builder(ego_leaves) if self.branch_builder else (None, [])
+        return self._branches[ego_leaves]
 
     @property
-    def has_branch(self) -> bool:
-        return self.cut_in_params is not None or self.cut_in_params_leaving is not None
+    def cut_in_params(self) -> np.ndarray | None:
+        return self.branch(False)[0]
+
+    @property
+    def cut_in_params_leaving(self) -> np.ndarray | None:
+        return self.branch(True)[0]
+
+    @property
+    def cut_ins(self) -> list[int]:
+        """Indices of the neighbours that either version of the branch changes."""
+        return sorted(set(self.branch(False)[1]) | set(self.branch(True)[1]))
+
+    def leaves_route(self, action: int) -> bool:
+        return self.ego_targets[action][1] != self.ego_route
 
     def candidate_params(self, action: int, cut_in: bool = False) -> np.ndarray:
         p = self.params
         if cut_in:
-            branch = self.cut_in_params_leaving if self.ego_targets[action][1] != self.ego_route else self.cut_in_params
+            branch = self.branch(self.leaves_route(action))[0]
             p = branch if branch is not None else self.params
         p = p.copy()
         p[0], p[1] = self.ego_targets[action][:2]
         return p
 
 
-def ego_target(ego, action: int, network) -> tuple[float, tuple]:
-    """Target speed and lane that MDPVehicle.act(action) would set.
+def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
+    """Per action, the target speed and lane that MDPVehicle.act(action) would set.
 
     As in ControlledVehicle.act, `follow_road` runs first: near a segment's end
     the target moves to the next segment, whose lanes may not be reachable yet.
@@ -73,17 +92,22 @@ def ego_target(ego, action: int, network) -> tuple[float, tuple]:
     lane = ego.target_lane_index
     if network.get_lane(lane).after_end(ego.position):
         lane = network.next_lane(lane, route=None, position=ego.position)
-    if action in (LANE_LEFT, LANE_RIGHT):
-        _from, _to, _id = lane
-        n_lanes = len(network.graph[_from][_to])
-        candidate = (_from, _to, int(np.clip(_id + (1 if action == LANE_RIGHT else -1), 0, n_lanes - 1)))
-        if network.get_lane(candidate).is_reachable_from(ego.position):
-            lane = candidate
+    _from, _to, _id = lane
+    n_lanes = len(network.graph[_from][_to])
+    index = int(ego.speed_to_index(ego.speed))
     speed = float(ego.target_speed)
-    if action in (FASTER, SLOWER):
-        index = int(ego.speed_to_index(ego.speed)) + (1 if action == FASTER else -1)
-        speed = float(ego.index_to_speed(int(np.clip(index, 0, ego.target_speeds.size - 1))))
-    return speed, lane
+    targets = {}
+    for action in scenario.ACTIONS:
+        target_lane, target_speed = lane, speed
+        if action in (LANE_LEFT, LANE_RIGHT):
+            candidate = (_from, _to, int(np.clip(_id + (1 if action == LANE_RIGHT else -1), 0, n_lanes - 1)))
+            if network.get_lane(candidate).is_reachable_from(ego.position):
+                target_lane = candidate
+        if action in (FASTER, SLOWER):
+            i = int(np.clip(index + (1 if action == FASTER else -1), 0, ego.target_speeds.size - 1))
+            target_speed = float(ego.index_to_speed(i))
+        targets[action] = (target_speed, target_lane)
+    return targets
 
 
 def unmodelled_gaps(pred: Prediction, envelope) -> np.ndarray:
@@ -130,10 +154,8 @@ class Predictor:
         base = env.unwrapped
         road, ego, network = base.road, base.vehicle, base.road.network
         n, g, spec = self.n_neighbours, self.geometry, self.spec
-        ego_targets = {}
-        for action in scenario.ACTIONS:
-            speed, lane = ego_target(ego, action, network)
-            ego_targets[action] = (speed, Geometry.route_of(lane), tuple(lane))
+        ego_targets = {action: (speed, Geometry.route_of(lane), tuple(lane))
+                       for action, (speed, lane) in ego_targets_of(ego, network).items()}
         neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()})
         obstacle = road.objects[0] if road.objects else None
         arrays = RoadArrays.of(road, g)
@@ -152,12 +174,11 @@ class Predictor:
         ego_route = Geometry.route_of(ego.lane_index)
         ego_routes = {t[1] for t in ego_targets.values()} | {ego_route}
         ego_can_leave = any(t[1] != ego_route for t in ego_targets.values())
-        branch_keep, branch_leave = [], []
         # Predicted targets first: whether a lane change goes on depends on the others' targets.
         predicted = {id(v): predicted_target_lane(v, arrays, index_of[id(v)], network, spec.dt, spec.n_steps)
                      for v in neighbours if v is not None}
         targets = {k: lane for k, (lane, _) in predicted.items()}
-        alternatives = self.mobil_alternatives(neighbours, predicted, arrays, index_of, ego_i, ego_targets, network)
+        before_abort = dict(predicted)  # what mobil_alternatives compares against
         aborted = {}  # predicted changes the abort rule undoes: the branch keeps them
         for v in neighbours:
             if v is None or tuple(targets[id(v)]) == tuple(v.lane_index):
@@ -172,6 +193,7 @@ class Predictor:
         # Neighbours on their way to another route: by a later MOBIL firing they follow no one there.
         leaving = {index_of[id(v)]: Geometry.route_of(v.lane_index) for v in neighbours
                    if v is not None and Geometry.route_of(predicted[id(v)][0]) != Geometry.route_of(v.lane_index)}
+        modelled = []  # (slot, parameter offset, vehicle, road index, target lane, switch step)
         for j, v in enumerate(neighbours):
             base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
             if v is None:
@@ -183,36 +205,43 @@ class Predictor:
             target_lane, switch = predicted[id(v)]
             block = params[base_p:base_p + n_nb + 2 * n_slot]
             self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
-            # The branch, in two versions: for the candidates that keep the ego's route, and for
-            # those that leave it (then the ego is no follower there for MOBIL to spare).
-            for ego_leaves, branch in ((False, branch_keep), (True, branch_leave)):
-                if ego_leaves and not ego_can_leave:
-                    continue
-                cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
-                                             alternatives, aborted, leaving, ego_leaves)
-                if cut_in is not None:
-                    branch.append((j, base_p, v, i, cut_in))
+            modelled.append((j, base_p, v, i, target_lane, switch))
         if obstacle is not None:
             params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
         else:
             params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
         if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
             raise StateError("the environment state holds NaN or inf")
-        branch_params = []
-        for branch in (branch_keep, branch_leave):
-            b = None
-            if branch:
-                b = params.copy()
-                for j, base_p, v, i, (lane, step, origin) in branch:
-                    block = b[base_p:base_p + n_nb + 2 * n_slot]
-                    block[:] = 0.0
-                    self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
-            branch_params.append(b)
+        alternatives = []  # mobil_alternatives, worked out with the first version of the branch
+
+        def build_branch(ego_leaves: bool):
+            """One version of the branch: for the candidates that keep the ego's route, or for
+            those that leave it (then the ego is no follower there for MOBIL to spare)."""
+            if ego_leaves and not ego_can_leave:
+                return None, []
+            if not alternatives:
+                alternatives.append(self.mobil_alternatives(neighbours, before_abort, arrays, index_of, ego_i,
+                                                            ego_targets, network))
+            changes = []
+            for j, base_p, v, i, target_lane, switch in modelled:
+                cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
+                                             alternatives[0], aborted, leaving, ego_leaves)
+                if cut_in is not None:
+                    changes.append((j, base_p, v, i, cut_in))
+            if not changes:
+                return None, []
+            b = params.copy()
+            for j, base_p, v, i, (lane, step, origin) in changes:
+                block = b[base_p:base_p + n_nb + 2 * n_slot]
+                block[:] = 0.0
+                self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
+            return b, [j for j, *_ in changes]
+
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
-        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route, *branch_params,
-                        sorted({j for j, *_ in branch_keep + branch_leave}),
-                        self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None)
+        return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route,
+                        self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None,
+                        build_branch)
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
                        aborted, leaving, ego_leaves):
@@ -253,7 +282,7 @@ class Predictor:
         alternatives = {}
         try:
             for speed in speeds:
-                arrays.target_speed[ego_i] = speed
+                arrays.set_target_speed(ego_i, speed)
                 for v in neighbours:
                     if v is None or id(v) in alternatives:
                         continue
@@ -261,7 +290,7 @@ class Predictor:
                     if tuple(alt[0]) != tuple(predicted[id(v)][0]):
                         alternatives[id(v)] = alt
         finally:
-            arrays.target_speed[ego_i] = current
+            arrays.set_target_speed(ego_i, current)
         return alternatives
 
     def unmodelled_envelope(self, base, neighbours, lanes: set[int]):
@@ -323,10 +352,13 @@ class Predictor:
         """
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
+        x_e, y_e = ego.position
         near = [v for v in base.road.vehicles if v is not ego
-                and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE
+                and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
                 and min(abs(scenario.lane_number(v.lane_index) - lane) for lane in lanes) <= 1]
-        near.sort(key=lambda v: abs(ego.lane_distance_to(v)))
+        lane = ego.lane  # ordered as by ego.lane_distance_to
+        s_e = lane.local_coordinates(ego.position)[0]
+        near.sort(key=lambda v: abs(lane.local_coordinates(v.position)[0] - s_e))
         near = near[:n]
         return near + [None] * (n - len(near))
 
@@ -339,22 +371,47 @@ class Predictor:
         """
         k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
-        p = np.stack([snap.candidate_params(a) for a in actions], axis=1)
-        branches = 1
-        if snap.has_branch:  # the cut-in branch, in the same call
-            p = np.hstack([p, np.stack([snap.candidate_params(a, cut_in=True) for a in actions], axis=1)])
-            u = np.hstack([u, u])
-            branches = 2
-        z = np.repeat(snap.z0[:, None], k * branches, axis=1)
-        preds = split_rollouts(mapped(self.fns, "rollout", k * branches)(z, p, u), k * branches,
-                               self.n_neighbours + 1, m)
+        # The cut-in branch, in the same call, for the candidates that have one (a branch equal
+        # to the main roll-out would change nothing).
+        branches = [snap.branch(snap.leaves_route(a))[0] for a in actions]
+        branched = [c for c, b in enumerate(branches) if b is not None]
+        columns = list(actions) + [actions[c] for c in branched]
+        p = np.array([snap.params] * k + [branches[c] for c in branched]).T  # (n_p, columns)
+        for c, a in enumerate(columns):
+            p[0, c], p[1, c] = snap.ego_targets[a][:2]
+        if branched:
+            u = np.hstack([u, u[:, branched]])
+        n_cols = len(columns)
+        z = np.repeat(snap.z0[:, None], n_cols, axis=1)
+        preds = split_rollouts(mapped(self.fns, "rollout", n_cols)(z, p, u), n_cols, self.n_neighbours + 1, m)
+        for c, branch in zip(branched, preds[k:]):
+            preds[c].cut_in = branch
         if jacobians:
-            outs = mapped(self.fns, "sensitivity", k)(z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
-            attach_sensitivities(preds[:k], outs, t)
-            if branches == 2:
-                attach_sensitivities(preds[k:], outs, t)
-        for c in range(k, k * branches):
-            preds[c - k].cut_in = preds[c]
+            self.attach_jacobians(preds[:k], z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
         for pred in preds[:k]:
             pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled)
         return preds[:k]
+
+    def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:
+        """The ego's accelerations per simulation step, (M, len(actions)): its own roll-out, the same as `predict`'s."""
+        k = len(actions)
+        u = np.asarray(corrections, dtype=float).reshape(self.spec.horizon, k)
+        z = np.repeat(snap.z0[:4, None], k, axis=1)
+        p = np.array([snap.ego_targets[a][:2] for a in actions]).T
+        return mapped(self.fns, "sensitivity", k)(z, p, u)[1]
+
+    def add_jacobians(self, snap: Snapshot, preds: list[Prediction], actions: list[int],
+                      corrections: np.ndarray) -> None:
+        """Give predictions made without `jacobians` their Jacobians (the same as `predict` would)."""
+        k = len(actions)
+        u = np.asarray(corrections, dtype=float).reshape(self.spec.horizon, k)
+        z = np.repeat(snap.z0[:4, None], k, axis=1)
+        p = np.stack([snap.candidate_params(a)[:len(EGO_PARAMS)] for a in actions], axis=1)
+        self.attach_jacobians(preds, z, p, u)
+
+    def attach_jacobians(self, preds: list[Prediction], z_ego, p_ego, u) -> None:
+        """The ego's sensitivities; a prediction's branch shares them (the neighbours are held on their paths)."""
+        outs = mapped(self.fns, "sensitivity", len(preds))(z_ego, p_ego, u)
+        attach_sensitivities(preds, outs, self.spec.horizon)
+        branched = [c for c, pred in enumerate(preds) if pred.cut_in is not None]
+        attach_sensitivities([preds[c].cut_in for c in branched], outs, self.spec.horizon, columns=branched)

@@ -241,13 +241,14 @@ class Shield:
     # ----------------------------------------------------------- optimisation
     def _optimisation(self, snap, proposed, order):
         s = self.settings
-        first = self.assess(self.predictor.predict(snap, [proposed])[0])
+        nominal = self.predictor.predict(snap, [proposed])
+        first = self.assess(nominal[0])
         if first.certifies(s.d_min):
             cand = self._candidate(proposed, first, "nominal")
             cand.certified = True
             return cand, [cand]
         # Minimal intervention: try to certify the proposed action with a correction first.
-        results = self._solve(snap, [proposed])
+        results = self._solve(snap, [proposed], nominal)
         if results[0].certified:
             return results[0], results
         results += self._solve(snap, [a for a in ACTIONS if a != proposed])
@@ -268,13 +269,20 @@ class Shield:
                          for a in ACTIONS}
         return self._qps[action]
 
-    def _solve(self, snap, actions: list[int]) -> list[CandidateResult]:
-        """SQP over the correction u for each of `actions`, batched through the model."""
+    def _solve(self, snap, actions: list[int], nominal=None) -> list[CandidateResult]:
+        """SQP over the correction u for each of `actions`, batched through the model.
+
+        `nominal`, optional: the actions' roll-outs at u = 0, already made.
+        """
         s = self.settings
         T, k = s.horizon, len(actions)
         per = self.predictor.spec.steps_per_action
         u_lin = np.zeros((T, k))
-        preds = self.predictor.predict(snap, actions, u_lin, jacobians=True)
+        if nominal is None:
+            preds = self.predictor.predict(snap, actions, u_lin, jacobians=True)
+        else:
+            preds = list(nominal)
+            self.predictor.add_jacobians(snap, preds, actions, u_lin)
         nominal = [self.assess(p) for p in preds]
         a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible
         a_hi = [np.maximum(s.a_max, p.a_ego) for p in preds]
@@ -347,12 +355,11 @@ class Shield:
         starts = slice(0, None, self.predictor.spec.steps_per_action)
         actions = [results[c].action for c in cols]
         u = np.zeros((s.horizon, len(cols)))
-        plans = self.predictor.predict(snap, actions, u)
         for _ in range(3):  # a fixed point: the controller's output depends on the speeds the plan leads to
-            for j, p in enumerate(plans):
-                controller = p.a_ego[starts] - u[:, j]  # a_ego = controller output + correction
-                u[:, j] = s.a_min - controller
-            plans = self.predictor.predict(snap, actions, u)
+            # The ego's own roll-out is enough here: its controller does not look at the others.
+            a_ego = self.predictor.ego_accelerations(snap, actions, u)
+            u = s.a_min - (a_ego[starts] - u)  # a_ego = controller output + correction
+        plans = self.predictor.predict(snap, actions, u)
         for j, (c, plan) in enumerate(zip(cols, plans)):
             check = self.assess(plan)
             if check.certifies(s.d_min):

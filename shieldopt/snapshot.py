@@ -88,15 +88,29 @@ class RoadArrays:
                           for r in (UPPER, LOWER, RAMP)}
         self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
         self._vy = (self.speed * np.sin(self.heading)).tolist()
-        # Positions never change after construction, so the searches keep; the followers' braking
-        # keeps with the target speeds it was computed for; MOBIL firings with the vehicle.
+        self._speed, self._heading = self.speed.tolist(), self.heading.tolist()
+        self._target_speed = self.target_speed.tolist()
+        # Positions never change after construction, so the searches keep; IDM accelerations keep
+        # with the target speed they were computed for; MOBIL firings with the vehicle.
         self._cache: dict = {}
+
+    def set_target_speed(self, i: int, value: float) -> None:
+        """Change object i's target speed (what-if evaluations of MOBIL)."""
+        self.target_speed[i] = value
+        self._target_speed[i] = float(value)
 
     def firings(self, vehicle, dt: float, n_steps: int) -> list[int]:
         """mobil_firings, kept: a snapshot asks for each car's several times."""
         key = ("firings", id(vehicle), dt, n_steps)
         if key not in self._cache:
             self._cache[key] = mobil_firings(vehicle, dt, n_steps)
+        return self._cache[key]
+
+    def reachable(self, network, lane_index, position) -> bool:
+        """`network.get_lane(lane_index).is_reachable_from(position)`, kept."""
+        key = ("reachable", lane_index, float(position[0]), float(position[1]))
+        if key not in self._cache:
+            self._cache[key] = network.get_lane(lane_index).is_reachable_from(position)
         return self._cache[key]
 
     def index(self, obj) -> int:
@@ -156,12 +170,17 @@ class RoadArrays:
         Objects in `exclude` are not on `route` by then. (None, 0) if there is no
         follower; the acceleration is 0 behind a static object.
         """
-        key = ("follower", i, route, t, tuple(sorted(exclude)), self.target_speed.tobytes())
+        key = ("follower", i, route, t, tuple(sorted(exclude)))
         if key not in self._cache:
             self._cache[key] = self._follower_at(i, route, t, exclude)
-        return self._cache[key]
+        rear, x_i, x_rear = self._cache[key]
+        if rear is None or not self.is_vehicle[rear]:
+            return rear, 0.0
+        v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
+        return rear, self.idm_of(self._speed[rear], self._target_speed[rear], x_i - x_rear, v_front)
 
-    def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float]:
+    def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float, float]:
+        """The follower's index, and i's and its x at t."""
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN
         x_i = self._x[i] + self._vx[i] * t
@@ -176,21 +195,21 @@ class RoadArrays:
             # On the route by then: a car finishing a lane change has left it.
             if abs(y0 + vy * t - centre_y(g, x, route)) <= reach:
                 rear, x_rear = k, x
-        if rear is None:
-            return None, 0.0
-        if not self.is_vehicle[rear]:
-            return rear, 0.0
-        v_front = self.speed[i] * math.cos(self.heading[i] - self.heading[rear])
-        return rear, self.idm_of(self.speed[rear], self.target_speed[rear], x_i - x_rear, v_front)
+        return rear, x_i, x_rear
 
     def idm(self, i: int | None, front: int | None) -> float:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
         if i is None or not self.is_vehicle[i]:
             return 0.0
-        if front is None:
-            return self.idm_of(self.speed[i], self.target_speed[i])
-        v_front = self.speed[front] * math.cos(self.heading[front] - self.heading[i])
-        return self.idm_of(self.speed[i], self.target_speed[i], self.x[front] - self.x[i], v_front)
+        key = ("idm", i, front, self._target_speed[i])  # only i's own target speed enters
+        if key not in self._cache:
+            if front is None:
+                self._cache[key] = self.idm_of(self._speed[i], self._target_speed[i])
+            else:
+                v_front = self._speed[front] * math.cos(self._heading[front] - self._heading[i])
+                self._cache[key] = self.idm_of(self._speed[i], self._target_speed[i], self._x[front] - self._x[i],
+                                               v_front)
+        return self._cache[key]
 
     def idm_of(self, v: float, target_speed: float, d: float | None = None, v_front: float = 0.0) -> float:
         """IDM acceleration at speed v behind a leader d metres ahead (centre to centre) at v_front."""
@@ -341,7 +360,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
     stopped_on_merge_lane = (tuple(lane_then) == scenario.MERGE_LANE
                              and getattr(vehicle, "retry_stopped_merge", False))
     for lane_index in network.side_lanes(lane_then):
-        if not network.get_lane(lane_index).is_reachable_from(position):
+        if not arrays.reachable(network, lane_index, position):
             continue
         if abs(vehicle.speed) < 1 and not stopped_on_merge_lane:
             continue
@@ -392,7 +411,7 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
             # Onto a route the ego uses, or off one: a car leaving the ego's lane turns (its box
             # reaches further along x) and brakes for its new lane's leader as it goes.
             if ((route not in ego_routes and Geometry.route_of(lane_then) not in ego_routes)
-                    or not network.get_lane(lane_index).is_reachable_from(position)):
+                    or not arrays.reachable(network, lane_index, position)):
                 continue
             if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
                                    today=fire == first):

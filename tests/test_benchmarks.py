@@ -23,8 +23,10 @@ def test_bench_shield_prints_json():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_shield.py"), "--states", "4",
                           "--steps", "6", "--json"], capture_output=True, text=True, check=True)
     result = json.loads(out.stdout)
-    assert set(result["latency"]) == {f"{k}_T{h}" for k in ("heuristic", "optimisation") for h in (3, 7, 9)}
-    assert all(r["decision_ms_p50"] > 0 for r in result["latency"].values())
+    assert set(result["latency"]) == {"shielded_states", "unshielded_states"}
+    for latency in result["latency"].values():
+        assert set(latency) == {f"{k}_T{h}" for k in ("heuristic", "optimisation") for h in (3, 7, 9)}
+        assert all(r["decision_ms_p50"] > 0 for r in latency.values())
     assert result["step_cost_T7"]["optimisation"]["ratio_p50"] > 0
 
 
