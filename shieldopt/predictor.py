@@ -18,8 +18,8 @@ from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import (RoadArrays, lane_change_conflict, possible_cut_in, possible_second_change,
-                                predicted_target_lane)
+from shieldopt.snapshot import (RoadArrays, lane_change_conflict, mobil_weighs, possible_cut_in,
+                                possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -279,12 +279,15 @@ class Predictor:
         """
         current = arrays.target_speed[ego_i]
         speeds = sorted({t[0] for t in ego_targets.values()} - {current})
+        dt, n_steps = self.spec.dt, self.spec.n_steps
+        swayed = [v for v in neighbours
+                  if v is not None and mobil_weighs(v, arrays, index_of[id(v)], ego_i, network, dt, n_steps)]
         alternatives = {}
         try:
-            for speed in speeds:
+            for speed in speeds if swayed else []:
                 arrays.set_target_speed(ego_i, speed)
-                for v in neighbours:
-                    if v is None or id(v) in alternatives:
+                for v in swayed:
+                    if id(v) in alternatives:
                         continue
                     alt = predicted_target_lane(v, arrays, index_of[id(v)], network, self.spec.dt, self.spec.n_steps)
                     if tuple(alt[0]) != tuple(predicted[id(v)][0]):
@@ -302,15 +305,15 @@ class Predictor:
         stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
         """
         ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
+        near_lanes = {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
         others = [v for v in base.road.vehicles if v is not ego and id(v) not in modelled
-                  and min(abs(scenario.lane_number(v.lane_index) - lane) for lane in lanes) <= 1]
+                  and scenario.lane_number(v.lane_index) in near_lanes]
         if not others:
             return None
         t = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
-        x0 = np.array([v.position[0] for v in others])[:, None]
-        v0 = np.maximum(np.array([v.speed for v in others]), 0.0)[:, None]
-        a_up = np.array([getattr(v, "COMFORT_ACC_MAX", 3.0) for v in others])[:, None]
-        a_down = np.array([max(getattr(v, "ACC_MAX", 6.0), v.speed if v.crashed else 0.0) for v in others])[:, None]
+        x0, v0, a_up, a_down = np.array([
+            (v.position[0], max(v.speed, 0.0), getattr(v, "COMFORT_ACC_MAX", 3.0),
+             max(getattr(v, "ACC_MAX", 6.0), v.speed if v.crashed else 0.0)) for v in others]).T[:, :, None]
         t_stop = v0 / a_down
         lo = x0 + np.where(t < t_stop, v0 * t - 0.5 * a_down * t ** 2, v0 ** 2 / (2 * a_down))
         hi = x0 + v0 * t + 0.5 * a_up * t ** 2
@@ -352,10 +355,11 @@ class Predictor:
         """
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
+        near_lanes = {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
         x_e, y_e = ego.position
         near = [v for v in base.road.vehicles if v is not ego
                 and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
-                and min(abs(scenario.lane_number(v.lane_index) - lane) for lane in lanes) <= 1]
+                and scenario.lane_number(v.lane_index) in near_lanes]
         lane = ego.lane  # ordered as by ego.lane_distance_to
         s_e = lane.local_coordinates(ego.position)[0]
         near.sort(key=lambda v: abs(lane.local_coordinates(v.position)[0] - s_e))

@@ -13,6 +13,7 @@ lateral margin) and of `IDMVehicle.acceleration` / `IDMVehicle.mobil`;
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,18 @@ def search_window(g: Geometry, x: float, route: int) -> tuple[float, float]:
                 g.sine_x1 + ext if x < g.sine_x0 else g.merge_x1 + ext)
     return (-ext if x < g.merge_x1 else g.sine_x1 - ext,
             g.merge_x1 + ext if x < g.sine_x1 else g.road_end + ext)
+
+
+_SIDE_LANES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def side_lanes(network, lane_index) -> list:
+    """`network.side_lanes(lane_index)`, kept per network: the road's lanes never change."""
+    per_network = _SIDE_LANES.setdefault(network, {})
+    key = tuple(lane_index)
+    if key not in per_network:
+        per_network[key] = network.side_lanes(key)
+    return per_network[key]
 
 
 def _not_zero(v: float) -> float:
@@ -104,6 +117,13 @@ class RoadArrays:
         key = ("firings", id(vehicle), dt, n_steps)
         if key not in self._cache:
             self._cache[key] = mobil_firings(vehicle, dt, n_steps)
+        return self._cache[key]
+
+    def first_decision(self, vehicle, network, dt: float, n_steps: int):
+        """first_decision on the vehicle's firings, kept: the same for every target speed tried."""
+        key = ("first decision", id(vehicle), dt, n_steps)
+        if key not in self._cache:
+            self._cache[key] = first_decision(vehicle, network, dt, self.firings(vehicle, dt, n_steps))
         return self._cache[key]
 
     def reachable(self, network, lane_index, position) -> bool:
@@ -334,7 +354,7 @@ def first_decision(vehicle, network, dt: float, firings: list[int]):
     """
     for fire in firings:  # mobil_firings
         lane_index, position = lane_at(vehicle, network, fire * dt)
-        if network.side_lanes(lane_index):
+        if side_lanes(network, lane_index):
             return fire, lane_index, position
     return None
 
@@ -351,7 +371,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
-    decision = first_decision(vehicle, network, dt, arrays.firings(vehicle, dt, n_steps))
+    decision = arrays.first_decision(vehicle, network, dt, n_steps)
     if decision is None:
         return vehicle.lane_index, n_steps
     fire, lane_then, position = decision
@@ -359,7 +379,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
     target = vehicle.lane_index
     stopped_on_merge_lane = (tuple(lane_then) == scenario.MERGE_LANE
                              and getattr(vehicle, "retry_stopped_merge", False))
-    for lane_index in network.side_lanes(lane_then):
+    for lane_index in side_lanes(network, lane_then):
         if not arrays.reachable(network, lane_index, position):
             continue
         if abs(vehicle.speed) < 1 and not stopped_on_merge_lane:
@@ -367,6 +387,21 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
         if arrays.mobil(i, own_route, Geometry.route_of(lane_index), vehicle):
             target = lane_index
     return target, (fire if target != vehicle.lane_index else n_steps)
+
+
+def mobil_weighs(vehicle, arrays: RoadArrays, i: int, j: int, network, dt: float, n_steps: int) -> bool:
+    """Whether object j's own IDM acceleration enters i's MOBIL decision in predicted_target_lane.
+
+    It does only where j is i's follower on i's lane or on a lane it weighs; otherwise the
+    decision does not depend on j's target speed.
+    """
+    if not isinstance(vehicle, IDMVehicle) or changing_lanes(vehicle) or not vehicle.enable_lane_change:
+        return False
+    decision = arrays.first_decision(vehicle, network, dt, n_steps)
+    if decision is None:
+        return False
+    lanes = [decision[1]] + list(side_lanes(network, decision[1]))
+    return any(arrays.neighbours(i, Geometry.route_of(lane))[1] == j for lane in lanes)
 
 
 def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
@@ -404,9 +439,9 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     for fire in firings:
         t = fire * dt
         lane_then, position = lane_at(vehicle, network, t)
-        if first is None and network.side_lanes(lane_then):
+        if first is None and side_lanes(network, lane_then):
             first = fire
-        for lane_index in network.side_lanes(lane_then):
+        for lane_index in side_lanes(network, lane_then):
             route = Geometry.route_of(lane_index)
             # Onto a route the ego uses, or off one: a car leaving the ego's lane turns (its box
             # reaches further along x) and brakes for its new lane's leader as it goes.
@@ -439,7 +474,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
         return None
     fire = later[0]
     origin = Geometry.route_of(vehicle.lane_index)
-    for lane_index in network.side_lanes(tuple(predicted_lane)):  # through lanes: side by side to the end
+    for lane_index in side_lanes(network, tuple(predicted_lane)):  # through lanes: side by side to the end
         route = Geometry.route_of(lane_index)
         if route not in ego_routes or route == origin:
             continue
@@ -456,7 +491,7 @@ def may_leave(vehicle, arrays: RoadArrays, before: int, dt: float) -> bool:
     if changing_lanes(vehicle):
         return True
     network = vehicle.road.network
-    return abs(vehicle.speed) >= 1 and any(network.side_lanes(lane_at(vehicle, network, m * dt)[0])
+    return abs(vehicle.speed) >= 1 and any(side_lanes(network, lane_at(vehicle, network, m * dt)[0])
                                            for m in arrays.firings(vehicle, dt, before))
 
 
