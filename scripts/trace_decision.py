@@ -34,7 +34,8 @@ def trace(env, shield: Shield, cert: dict) -> None:
     print(f"re-check: min gap {r.min_gap:.2f} m at simulation step {r.step}, violated {r.violated}")
     u = np.asarray(cert["correction"], dtype=float)[:, None]
     (pred,) = shield.predictor.predict(snap, [cert["executed"]], u)
-    branches = {"main": pred, "branch": pred.cut_in}
+    branches = {"main": pred, "branch": pred.branches[0] if pred.branches else None,
+                "late branch": pred.branches[1] if len(pred.branches) > 1 else None}
     slot = {id(v): j for j, v in enumerate(snap.neighbours) if v is not None}
     vehicles = list(base.road.vehicles)
     ego_i = vehicles.index(base.vehicle)
@@ -56,7 +57,7 @@ def trace(env, shield: Shield, cert: dict) -> None:
         mine = [r for r in rows if r[0] == idx]
         o = mine[0][3]
         print(f"\nobject {idx} ({type(o).__name__}, model slot {mine[0][2]}):")
-        print("  step  sim gap  sim dy | main gap  main dy | branch gap branch dy | sim lane -> target")
+        print("  step  sim gap  sim dy | main gap  main dy | branch gap branch dy |  late gap  late dy | sim lane -> target")
         for _, k, j, o, g, dy, model in mine:
             cells = " | ".join(f"{v[0]:8.2f} {v[1]:8.2f}" if v[0] is not None else f"{'-':>8} {'-':>8}"
                                for v in model.values())

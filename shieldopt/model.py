@@ -26,7 +26,7 @@ mapped over the candidate actions, and differentiated with respect to u.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import casadi as ca
@@ -534,7 +534,7 @@ class Prediction:
     jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
     jac_a: np.ndarray | None = None  # (M, T_n)
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u
-    cut_in: "Prediction | None" = None  # the same candidate with every possible cut-in made
+    branches: list = field(default_factory=list)  # the same candidate with possible cut-ins made (Snapshot.branches)
     unmodelled_gap: np.ndarray | None = None  # (M,) lower bound on the gap to any unmodelled vehicle [m]
 
 

@@ -18,7 +18,7 @@ from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import (RoadArrays, lane_change_conflict, mobil_weighs, possible_cut_in,
+from shieldopt.snapshot import (RoadArrays, lane_change_conflict, mobil_weighs, possible_cut_ins,
                                 possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
@@ -48,14 +48,28 @@ class Snapshot:
     branch_builder: object = None  # ego_leaves -> (params or None, indices of the neighbours it changes)
     _branches: dict = field(default_factory=dict)
 
-    def branch(self, ego_leaves: bool) -> tuple[np.ndarray | None, list[int]]:
+    def branch(self, ego_leaves: bool, late: bool = False) -> tuple[np.ndarray | None, list[int]]:
         """The model's inputs with every possible cut-in made and every lane change still to be
         decided undone (None if there is neither): the branch whose gaps count where they are
         worse. One version for the candidates that keep the ego's route (`ego_leaves` False),
-        one for those that leave it."""
-        if ego_leaves not in self._branches:
-            self._branches[ego_leaves] = self.branch_builder(ego_leaves) if self.branch_builder else (None, [])
-        return self._branches[ego_leaves]
+        one for those that leave it. With `late`, each possible cut-in comes at the last MOBIL
+        firing where it could instead of the first (None where that changes nothing)."""
+        key = (ego_leaves, late)
+        if key not in self._branches:
+            if self.branch_builder is None:
+                self._branches[key] = (None, [], ())
+            else:
+                early = None
+                if late:  # a late version that makes the same changes adds nothing
+                    self.branch(ego_leaves)
+                    early = self._branches[(ego_leaves, False)][2]
+                self._branches[key] = self.branch_builder(ego_leaves, late, unless=early)
+        return self._branches[key][:2]
+
+    def branches(self, action: int) -> list[np.ndarray]:
+        """The parameters of every branch an action's roll-out is checked on, besides the main one."""
+        leaves = self.leaves_route(action)
+        return [b for b in (self.branch(leaves)[0], self.branch(leaves, late=True)[0]) if b is not None]
 
     @property
     def cut_in_params(self) -> np.ndarray | None:
@@ -67,18 +81,14 @@ class Snapshot:
 
     @property
     def cut_ins(self) -> list[int]:
-        """Indices of the neighbours that either version of the branch changes."""
-        return sorted(set(self.branch(False)[1]) | set(self.branch(True)[1]))
+        """Indices of the neighbours that some version of the branch changes."""
+        return sorted({j for leaves in (False, True) for late in (False, True) for j in self.branch(leaves, late)[1]})
 
     def leaves_route(self, action: int) -> bool:
         return self.ego_targets[action][1] != self.ego_route
 
-    def candidate_params(self, action: int, cut_in: bool = False) -> np.ndarray:
-        p = self.params
-        if cut_in:
-            branch = self.branch(self.leaves_route(action))[0]
-            p = branch if branch is not None else self.params
-        p = p.copy()
+    def candidate_params(self, action: int) -> np.ndarray:
+        p = self.params.copy()
         p[0], p[1] = self.ego_targets[action][:2]
         return p
 
@@ -214,28 +224,31 @@ class Predictor:
             raise StateError("the environment state holds NaN or inf")
         alternatives = []  # mobil_alternatives, worked out with the first version of the branch
 
-        def build_branch(ego_leaves: bool):
+        def build_branch(ego_leaves: bool, late: bool, unless=None):
             """One version of the branch: for the candidates that keep the ego's route, or for
-            those that leave it (then the ego is no follower there for MOBIL to spare)."""
+            those that leave it (then the ego is no follower there for MOBIL to spare); with
+            possible cut-ins at their first firing, or with `late` at their last. Returns
+            (params, changed slots, the changes); no params if the changes are `unless`."""
             if ego_leaves and not ego_can_leave:
-                return None, []
+                return None, [], ()
             if not alternatives:
                 alternatives.append(self.mobil_alternatives(neighbours, before_abort, arrays, index_of, ego_i,
                                                             ego_targets, network))
             changes = []
             for j, base_p, v, i, target_lane, switch in modelled:
                 cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
-                                             alternatives[0], aborted, leaving, ego_leaves)
+                                             alternatives[0], aborted, leaving, ego_leaves, late)
                 if cut_in is not None:
                     changes.append((j, base_p, v, i, cut_in))
-            if not changes:
-                return None, []
+            signature = tuple((j, tuple(lane), step, tuple(origin)) for j, _, _, _, (lane, step, origin) in changes)
+            if not changes or signature == unless:
+                return None, [], signature
             b = params.copy()
             for j, base_p, v, i, (lane, step, origin) in changes:
                 block = b[base_p:base_p + n_nb + 2 * n_slot]
                 block[:] = 0.0
                 self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
-            return b, [j for j, *_ in changes]
+            return b, [j for j, *_ in changes], signature
 
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
@@ -244,14 +257,17 @@ class Predictor:
                         build_branch)
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
-                       aborted, leaving, ego_leaves):
+                       aborted, leaving, ego_leaves, late=False):
         """The lane change (lane, step, origin lane) that neighbour v makes in the alternative branch, or None.
 
         The origin lane is v's own, except for a second change: then it is the lane the first leads to.
+        With `late`, a possible cut-in comes at the last firing where it could.
         """
         spec = self.spec
-        cut_in = possible_cut_in(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
-                                 target_lane, self.ego_braking, ego_leaves=ego_leaves, leaving=leaving)
+        passable = arrays.kept(("cut-ins", i, ego_leaves), lambda: possible_cut_ins(
+            v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane, self.ego_braking,
+            ego_leaves=ego_leaves, leaving=leaving))
+        cut_in = (passable[-1] if late else passable[0]) if passable else None
         if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
                 and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
             cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
@@ -375,21 +391,21 @@ class Predictor:
         """
         k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
-        # The cut-in branch, in the same call, for the candidates that have one (a branch equal
+        # The cut-in branches, in the same call, for the candidates that have them (a branch equal
         # to the main roll-out would change nothing).
-        branches = [snap.branch(snap.leaves_route(a))[0] for a in actions]
-        branched = [c for c, b in enumerate(branches) if b is not None]
-        columns = list(actions) + [actions[c] for c in branched]
-        p = np.array([snap.params] * k + [branches[c] for c in branched]).T  # (n_p, columns)
+        owner = [c for c, a in enumerate(actions) for _ in snap.branches(a)]  # the candidate of each branch column
+        branch_params = [b for a in actions for b in snap.branches(a)]
+        columns = list(actions) + [actions[c] for c in owner]
+        p = np.array([snap.params] * k + branch_params).T  # (n_p, columns)
         for c, a in enumerate(columns):
             p[0, c], p[1, c] = snap.ego_targets[a][:2]
-        if branched:
-            u = np.hstack([u, u[:, branched]])
+        if owner:
+            u = np.hstack([u, u[:, owner]])
         n_cols = len(columns)
         z = np.repeat(snap.z0[:, None], n_cols, axis=1)
         preds = split_rollouts(mapped(self.fns, "rollout", n_cols)(z, p, u), n_cols, self.n_neighbours + 1, m)
-        for c, branch in zip(branched, preds[k:]):
-            preds[c].cut_in = branch
+        for c, branch in zip(owner, preds[k:]):
+            preds[c].branches.append(branch)
         if jacobians:
             self.attach_jacobians(preds[:k], z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
         for pred in preds[:k]:
@@ -417,5 +433,5 @@ class Predictor:
         """The ego's sensitivities; a prediction's branch shares them (the neighbours are held on their paths)."""
         outs = mapped(self.fns, "sensitivity", len(preds))(z_ego, p_ego, u)
         attach_sensitivities(preds, outs, self.spec.horizon)
-        branched = [c for c, pred in enumerate(preds) if pred.cut_in is not None]
-        attach_sensitivities([preds[c].cut_in for c in branched], outs, self.spec.horizon, columns=branched)
+        owner = [c for c, pred in enumerate(preds) for _ in pred.branches]
+        attach_sensitivities([b for pred in preds for b in pred.branches], outs, self.spec.horizon, columns=owner)

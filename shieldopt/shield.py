@@ -158,14 +158,13 @@ class Shield:
     def assess(self, pred: Prediction) -> _Assessment:
         """Minimum gap, its binding pair, the first violation and the terminal condition of a roll-out.
 
-        With a cut-in branch, the worst of both branches counts, gap by gap.
+        With cut-in branches, the worst of all branches counts, gap by gap.
         """
         s = self.settings
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
         slack, constrained = self.terminal_slack(pred, overlap)
-        if pred.cut_in is not None:
-            b = pred.cut_in
+        for b in pred.branches:
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
@@ -179,8 +178,6 @@ class Shield:
         masked = np.where(overlap, gaps, np.inf)
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
         envelope = pred.unmodelled_gap if pred.unmodelled_gap is not None else np.full(gaps.shape[1], np.inf)
-        if pred.cut_in is not None and pred.cut_in.unmodelled_gap is not None:
-            envelope = np.minimum(envelope, pred.cut_in.unmodelled_gap)
         masked = np.vstack([masked, envelope])
         flat = int(np.argmin(masked))
         j, m = divmod(flat, masked.shape[1])

@@ -119,6 +119,12 @@ class RoadArrays:
             self._cache[key] = mobil_firings(vehicle, dt, n_steps)
         return self._cache[key]
 
+    def kept(self, key, compute):
+        """compute(), kept under `key` for the life of these arrays (the state they hold never changes)."""
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
     def first_decision(self, vehicle, network, dt: float, n_steps: int):
         """first_decision on the vehicle's firings, kept: the same for every target speed tried."""
         key = ("first decision", id(vehicle), dt, n_steps)
@@ -404,10 +410,10 @@ def mobil_weighs(vehicle, arrays: RoadArrays, i: int, j: int, network, dt: float
     return any(arrays.neighbours(i, Geometry.route_of(lane))[1] == j for lane in lanes)
 
 
-def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
+def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
                     ego_routes: set[int], predicted_lane, ego_braking: float = 6.0, ego_leaves: bool = False,
-                    leaving: dict | None = None):
-    """A side lane that the neighbour's next MOBIL decision could still choose, onto or off the ego's lanes.
+                    leaving: dict | None = None) -> list[tuple]:
+    """Side lanes that the neighbour's next MOBIL decisions could still choose, onto or off the ego's lanes.
 
     MOBIL is evaluated on the state when the timer fires, which the model only
     knows at the start of the horizon. A lane change onto or off a lane the ego
@@ -423,19 +429,21 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
     leave, where they are no followers at a later firing.
     A follower that could itself have changed lanes by the firing (`may_leave`)
     may be gone: then the criterion is also judged on the one behind it.
-    Returns (lane index, step) or None.
+    Returns a (lane index, step) for each firing where the criterion could pass, in order
+    (a late cut-in can be the worse one: the car has come closer by then).
     """
     if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
             or predicted_lane != vehicle.lane_index):
-        return None
+        return []
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
     firings = [m for m in arrays.firings(vehicle, dt, n_steps) if m > 0]
     if not firings or abs(vehicle.speed) < 1:
-        return None
+        return []
     # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
     # The criterion is judged two ways, and either passing keeps the branch: on today's state, and
     # with everyone driven on at constant speed to the firing (a follower may have passed by then).
     first = None  # the first firing with a side lane to decide on
+    found = []
     for fire in firings:
         t = fire * dt
         lane_then, position = lane_at(vehicle, network, t)
@@ -450,8 +458,9 @@ def possible_cut_in(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_s
                 continue
             if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
                                    today=fire == first):
-                return lane_index, fire
-    return None
+                found.append((lane_index, fire))
+                break
+    return found
 
 
 def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_steps: int, ego_i: int,
@@ -463,7 +472,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
     merge lane may change again, towards the ego, at its next firing (once it is
     on its new lane, `change_lane_policy` decides again). The next firing after
     `switch` is taken as the car's first one on its new lane. MOBIL's safety
-    criterion is judged as in `possible_cut_in`. Returns (lane index, step) or None.
+    criterion is judged as in `possible_cut_ins`. Returns (lane index, step) or None.
     """
     if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
         return None
@@ -497,7 +506,7 @@ def may_leave(vehicle, arrays: RoadArrays, before: int, dt: float) -> bool:
 
 def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: int, dt: float, ego_i: int,
                         ego_braking: float, ego_leaves: bool, leaving: dict | None, today: bool) -> bool:
-    """Whether MOBIL's safety criterion for i's change onto `route` at step `fire` could pass (see possible_cut_in)."""
+    """Whether MOBIL's safety criterion for i's change onto `route` at step `fire` could pass (see possible_cut_ins)."""
     t = fire * dt
     # Who is no follower on this route at the firing: those predicted to leave it, and the
     # ego if its plan leaves it (then not even today).

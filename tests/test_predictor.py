@@ -14,7 +14,7 @@ from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, G
                              build_rollout, build_sensitivity, build_step, slot_size)
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
-from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_in, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_ins, predicted_target_lane
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -258,8 +258,8 @@ def test_a_follower_that_may_leave_no_longer_blocks_a_possible_cut_in(empty_env,
     arrays = RoadArrays.of(env.unwrapped.road, geometry)
     i, ego_i = arrays.index(car), arrays.index(ego)
     assert arrays.follower_at(i, LOWER, 10 * dt)[0] == arrays.index(follower)
-    cut_in = possible_cut_in(car, arrays, i, env.unwrapped.road.network, dt, 21, ego_i, {RAMP}, car.lane_index)
-    assert (cut_in is not None) == follower_can_leave
+    cut_ins = possible_cut_ins(car, arrays, i, env.unwrapped.road.network, dt, 21, ego_i, {RAMP}, car.lane_index)
+    assert bool(cut_ins) == follower_can_leave
 
 
 def test_a_gap_counts_the_step_highway_env_looks_ahead(empty_env):
@@ -310,3 +310,26 @@ def test_nan_in_the_state_is_a_clear_error():
     pred = Predictor(7)
     with pytest.raises(StateError, match="NaN"):
         pred.snapshot(env)
+
+
+def test_a_late_cut_in_gets_a_branch_of_its_own(empty_env):
+    # A fast car behind on the next lane whose MOBIL timer fires twice within the horizon: a cut-in
+    # at the second firing comes closer (the car has caught up) than one at the first, where the
+    # car has the time to brake behind the ego. The first-firing branch alone would miss it.
+    from shieldopt.shield import Shield
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 150.0, 9.0)
+    ego.target_speed = 10.0
+    car = place(env, ("b", "c", 0), 120.0, 23.0, target_speed=25.0)
+    car.timer = car.LANE_CHANGE_DELAY - 1.5 / env.unwrapped.config["simulation_frequency"]  # fires at steps 2, 18
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    steps = [neighbour_params(snap, car, snap.branch(False, late)[0])["switch_step"] for late in (False, True)]
+    assert steps == [2, 18]
+    (pred,) = shield.predictor.predict(snap, [1])  # IDLE
+    assert len(pred.branches) == 2
+    both = shield.assess(pred)
+    pred.branches = pred.branches[:1]
+    first_only = shield.assess(pred)
+    assert both.margin < first_only.margin - 3.0  # 4.8 m against 10.5 m
