@@ -5,7 +5,7 @@
 On hard-mode states from random actions (as bench_shield.py samples them):
 the median time of one roll-out call with 1 and 10 columns, for the compiled
 model and for the same model in CasADi's virtual machine, side by side; the
-median snapshot time; and, over the optimisation shield's decisions (T_n = 7),
+median snapshot time (with the cut-in branches the proposed action needs); and, over the optimisation shield's decisions (T_n = 7),
 OSQP's iterations and solve time per QP.
 """
 
@@ -63,7 +63,9 @@ def main(argv=None) -> int:
                 per_state[name].append(median_ms(lambda fn=fn: fn(z, p, u), 20))
         rollout[f"columns_{k}"] = {f"{name}_ms": float(np.median(v)) for name, v in per_state.items()}
         rollout[f"columns_{k}"]["vm_over_compiled"] = rollout[f"columns_{k}"]["vm_ms"] / rollout[f"columns_{k}"]["compiled_ms"]
-    snapshot_ms = float(np.median([median_ms(lambda env=env: predictor.snapshot(env), 5) for env, _ in states]))
+    # The snapshot as the nominal path pays for it: with the cut-in branches the proposed action needs.
+    snapshot_ms = float(np.median([median_ms(lambda env=env, a=a: predictor.snapshot(env).branches(a), 5)
+                                   for env, a in states]))
     iterations, solve_ms = [], []
     for env, action in states:
         for c in shield.certify_action(env, action).certificate.candidates:

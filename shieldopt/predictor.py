@@ -44,9 +44,10 @@ class Snapshot:
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
     # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
     unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-    # The cut-in branch, built on first use: the nominal path needs one version at most.
-    branch_builder: object = None  # ego_leaves -> (params or None, indices of the neighbours it changes)
-    _branches: dict = field(default_factory=dict)
+    # The cut-in branches, built on first use: the nominal path needs the proposed action's alone.
+    # (ego_leaves, late, unless) -> (params or None, slots of the neighbours it changes, the changes)
+    branch_builder: object = None
+    _branches: dict = field(default_factory=dict)  # (ego_leaves, late) -> what branch_builder gave
 
     def branch(self, ego_leaves: bool, late: bool = False) -> tuple[np.ndarray | None, list[int]]:
         """The model's inputs with every possible cut-in made and every lane change still to be
@@ -110,11 +111,11 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
     for action in scenario.ACTIONS:
         target_lane, target_speed = lane, speed
         if action in (LANE_LEFT, LANE_RIGHT):
-            candidate = (_from, _to, int(np.clip(_id + (1 if action == LANE_RIGHT else -1), 0, n_lanes - 1)))
+            candidate = (_from, _to, min(max(int(_id) + (1 if action == LANE_RIGHT else -1), 0), n_lanes - 1))
             if network.get_lane(candidate).is_reachable_from(ego.position):
                 target_lane = candidate
         if action in (FASTER, SLOWER):
-            i = int(np.clip(index + (1 if action == FASTER else -1), 0, ego.target_speeds.size - 1))
+            i = min(max(index + (1 if action == FASTER else -1), 0), ego.target_speeds.size - 1)
             target_speed = float(ego.index_to_speed(i))
         targets[action] = (target_speed, target_lane)
     return targets

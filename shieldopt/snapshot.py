@@ -97,8 +97,9 @@ class RoadArrays:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
         self._x, self._y = self.x.tolist(), self.y.tolist()
-        self._on_route = {r: [abs(y - centre_y(g, x, r)) <= reach for x, y in zip(self._x, self._y)]
-                          for r in (UPPER, LOWER, RAMP)}
+        self._on_route = {r: [abs(y - centre) <= reach for y in self._y]
+                          for r, centre in ((UPPER, g.upper_y), (LOWER, g.lower_y))}  # straight: centre_y is constant
+        self._on_route[RAMP] = [abs(y - centre_y(g, x, RAMP)) <= reach for x, y in zip(self._x, self._y)]
         self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
         self._vy = (self.speed * np.sin(self.heading)).tolist()
         self._speed, self._heading = self.speed.tolist(), self.heading.tolist()
