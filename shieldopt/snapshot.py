@@ -50,6 +50,17 @@ def search_window(g: Geometry, x: float, route: int) -> tuple[float, float]:
             g.merge_x1 + ext if x < g.sine_x1 else g.road_end + ext)
 
 
+_KINDS: dict = {}
+
+
+def is_kind(obj, cls) -> bool:
+    """isinstance(obj, cls), kept per type: highway-env's vehicles are ABCs, slow to check."""
+    key = (type(obj), cls)
+    if key not in _KINDS:
+        _KINDS[key] = isinstance(obj, cls)
+    return _KINDS[key]
+
+
 _SIDE_LANES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
@@ -85,7 +96,7 @@ class RoadArrays:
     def of(cls, road, geometry: Geometry) -> "RoadArrays":
         objects = list(road.vehicles) + list(road.objects)
         pos = np.array([o.position for o in objects], dtype=float).reshape(-1, 2)
-        is_vehicle = np.array([isinstance(o, Vehicle) for o in objects])
+        is_vehicle = np.array([is_kind(o, Vehicle) for o in objects])
         return cls(
             objects=objects, x=pos[:, 0].copy(), y=pos[:, 1].copy(),
             heading=np.array([o.heading for o in objects], dtype=float),
@@ -186,7 +197,7 @@ class RoadArrays:
         key = ("merging", route)
         if key not in self._cache:
             self._cache[key] = [k for k, o in enumerate(self.objects)
-                                if isinstance(o, ControlledVehicle) and changing_lanes(o)
+                                if is_kind(o, ControlledVehicle) and changing_lanes(o)
                                 and Geometry.route_of(o.target_lane_index) == route
                                 and Geometry.route_of(o.lane_index) != route]
         return self._cache[key]
@@ -329,7 +340,7 @@ def lane_change_conflict(vehicle, target, objects, targets: dict, within: float)
     if vehicle.lane_index[:2] != tuple(target)[:2] or tuple(target) == tuple(vehicle.lane_index):
         return False
     for v in objects:
-        if v is vehicle or not isinstance(v, ControlledVehicle) or v.lane_index == target:
+        if v is vehicle or not is_kind(v, ControlledVehicle) or v.lane_index == target:
             continue
         if tuple(targets.get(id(v), v.target_lane_index)) == tuple(target):
             d = vehicle.lane_distance_to(v)
@@ -374,7 +385,7 @@ def predicted_target_lane(vehicle, arrays: RoadArrays, i: int, network, dt: floa
     has a side lane to decide on; if that is within the horizon and MOBIL
     recommends a side lane, the change starts at that step.
     """
-    if not isinstance(vehicle, IDMVehicle) or changing_lanes(vehicle):
+    if not is_kind(vehicle, IDMVehicle) or changing_lanes(vehicle):
         return vehicle.target_lane_index, 0
     if not vehicle.enable_lane_change:
         return vehicle.lane_index, n_steps
@@ -402,7 +413,7 @@ def mobil_weighs(vehicle, arrays: RoadArrays, i: int, j: int, network, dt: float
     It does only where j is i's follower on i's lane or on a lane it weighs; otherwise the
     decision does not depend on j's target speed.
     """
-    if not isinstance(vehicle, IDMVehicle) or changing_lanes(vehicle) or not vehicle.enable_lane_change:
+    if not is_kind(vehicle, IDMVehicle) or changing_lanes(vehicle) or not vehicle.enable_lane_change:
         return False
     decision = arrays.first_decision(vehicle, network, dt, n_steps)
     if decision is None:
@@ -433,7 +444,7 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
     Returns a (lane index, step) for each firing where the criterion could pass, in order
     (a late cut-in can be the worse one: the car has come closer by then).
     """
-    if (not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
+    if (not is_kind(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
             or predicted_lane != vehicle.lane_index):
         return []
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
@@ -475,7 +486,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
     `switch` is taken as the car's first one on its new lane. MOBIL's safety
     criterion is judged as in `possible_cut_ins`. Returns (lane index, step) or None.
     """
-    if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
+    if not is_kind(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
         return None
     if tuple(predicted_lane) == tuple(vehicle.lane_index) or Geometry.route_of(predicted_lane) == RAMP:
         return None
@@ -496,7 +507,7 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
 
 def may_leave(vehicle, arrays: RoadArrays, before: int, dt: float) -> bool:
     """Whether a vehicle could have left its lane before step `before`: changing lanes, or a MOBIL firing by then."""
-    if not isinstance(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
+    if not is_kind(vehicle, IDMVehicle) or not vehicle.enable_lane_change:
         return False
     if changing_lanes(vehicle):
         return True
