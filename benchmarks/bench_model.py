@@ -5,8 +5,9 @@
 On hard-mode states from random actions (as bench_shield.py samples them):
 the median time of one roll-out call with 1 and 10 columns, for the compiled
 model and for the same model in CasADi's virtual machine, side by side; the
-median snapshot time (with the cut-in branches the proposed action needs); and, over the optimisation shield's decisions (T_n = 7),
-OSQP's iterations and solve time per QP.
+median snapshot time (with the cut-in branches the proposed action needs) and
+how many branch roll-outs that action carries; and, over the optimisation
+shield's decisions (T_n = 7), OSQP's iterations and solve time per QP.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ def main(argv=None) -> int:
     # The snapshot as the nominal path pays for it: with the cut-in branches the proposed action needs.
     snapshot_ms = float(np.median([median_ms(lambda env=env, a=a: predictor.snapshot(env).branches(a), 5)
                                    for env, a in states]))
+    # How many branch roll-outs the proposed action's nominal prediction carries (0, 1 or 2).
+    branch_columns = [len(predictor.snapshot(env).branches(a)) for env, a in states]
     iterations, solve_ms = [], []
     for env, action in states:
         for c in shield.certify_action(env, action).certificate.candidates:
@@ -74,6 +77,7 @@ def main(argv=None) -> int:
                 solve_ms.append(c.solve_ms)
     result = {
         "states": len(states), "rollout": rollout, "snapshot_ms_p50": snapshot_ms,
+        "branch_columns": {str(n): branch_columns.count(n) for n in (0, 1, 2)},
         "osqp": {"candidates_solved": len(iterations),
                  "iterations_p50": float(np.median(iterations)) if iterations else None,
                  "solve_ms_p50": float(np.median(solve_ms)) if solve_ms else None},
