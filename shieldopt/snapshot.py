@@ -108,9 +108,12 @@ class RoadArrays:
         g = self.geometry
         reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
         self._x, self._y = self.x.tolist(), self.y.tolist()
-        self._on_route = {r: [abs(y - centre) <= reach for y in self._y]
-                          for r, centre in ((UPPER, g.upper_y), (LOWER, g.lower_y))}  # straight: centre_y is constant
-        self._on_route[RAMP] = [abs(y - centre_y(g, x, RAMP)) <= reach for x, y in zip(self._x, self._y)]
+        on_route = {r: [abs(y - centre) <= reach for y in self._y]  # straight routes: centre_y is constant
+                    for r, centre in ((UPPER, g.upper_y), (LOWER, g.lower_y))}
+        on_route[RAMP] = [abs(y - centre_y(g, x, RAMP)) <= reach for x, y in zip(self._x, self._y)]
+        # (index, x) of the objects on each route, in index order: what the searches loop over.
+        self._members = {r: [(k, x) for k, (x, on) in enumerate(zip(self._x, flags)) if on]
+                         for r, flags in on_route.items()}
         self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
         self._vy = (self.speed * np.sin(self.heading)).tolist()
         self._speed, self._heading = self.speed.tolist(), self.heading.tolist()
@@ -163,13 +166,12 @@ class RoadArrays:
 
     def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
         # A plain loop: on a road's 10-30 objects it is several times faster than numpy's masks.
-        lo, hi = search_window(self.geometry, self.x[i], route)
-        xs, on = self._x, self._on_route[route]
-        x_i = xs[i]
+        x_i = self._x[i]
+        lo, hi = search_window(self.geometry, x_i, route)
         front = rear = None
         x_front = x_rear = 0.0
-        for k, x in enumerate(xs):
-            if not on[k] or k == i or k in exclude or x < lo or x >= hi:
+        for k, x in self._members[route]:
+            if k == i or k in exclude or x < lo or x >= hi:
                 continue
             if x >= x_i:
                 if front is None or x <= x_front:  # ties go to the later object, as highway-env's `s_v <= s_front`
