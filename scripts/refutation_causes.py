@@ -30,7 +30,7 @@ from shieldopt.model import Geometry
 from shieldopt.provenance import provenance
 from shieldopt.recheck import overlap_gap, recheck, simulate_plan
 from shieldopt.shield import Shield
-from shieldopt.verify import load_policy
+from shieldopt.verify import episode_seeds, load_policy
 from shieldopt.wrapper import ShieldWrapper
 
 
@@ -92,8 +92,7 @@ def main(argv=None) -> int:
                 found.append({"seed": episode_seed[0], "step": cert["step"], **classify(env, shield, cert)})
 
         env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=on_decision)
-        for episode in range(args.episodes):
-            seed = args.seed * 1_000_000 + 100_000 * list(shieldopt.MODES).index(mode) + episode
+        for seed in episode_seeds(args.seed, mode, args.episodes):  # the seeds `shieldopt verify` uses
             rng = np.random.default_rng(seed)
             episode_seed[0] = seed
             obs, _ = env.reset(seed=seed)
