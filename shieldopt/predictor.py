@@ -42,8 +42,9 @@ class Snapshot:
     digest: str  # hash of the inputs, for certificates
     ego_route: int  # the route the ego is on
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
-    # step, under any acceleration IDM can command. (lo, hi, half-extent): (n_u, M), (n_u, M), (n_u,).
-    unmodelled: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    # step, under any acceleration IDM can command. (lo, hi, half-extent, speed lo, speed hi):
+    # x bounds (n_u, M), (n_u, M), (n_u,), speed bounds (n_u, M), (n_u, M).
+    unmodelled: tuple | None = None
     # The cut-in branches, built on first use: the nominal path needs the proposed action's alone.
     # (ego_leaves, late, unless) -> (params or None, slots of the neighbours it changes, the changes)
     branch_builder: object = None
@@ -121,17 +122,25 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
     return targets
 
 
-def unmodelled_gaps(pred: Prediction, envelope) -> np.ndarray:
-    """Per simulation step, a lower bound on the gap to any unmodelled vehicle (inf if there is none)."""
+def unmodelled_gaps(pred: Prediction, envelope, dt: float) -> np.ndarray:
+    """Per simulation step, a lower bound on the gap to any unmodelled vehicle (inf if there is none).
+
+    Like the modelled gaps, it loses what one step (`dt`) closes of it at the most the vehicle's
+    speed bounds allow: highway-env declares a crash when the boxes, moved on by one step, would
+    intersect.
+    """
     m = pred.gaps.shape[1]
     if envelope is None:
         return np.full(m, np.inf)
-    lo, hi, half = envelope
-    x_e, psi = pred.traj[0, 0, 1:], pred.traj[0, 2, 1:]
+    lo, hi, half, v_lo, v_hi = envelope
+    x_e, psi, v_e = pred.traj[0, 0, 1:], pred.traj[0, 2, 1:], pred.traj[0, 3, 1:]
     half_e = VEHICLE_LENGTH / 2 * np.abs(np.cos(psi)) + VEHICLE_WIDTH / 2 * np.abs(np.sin(psi))
     # Distance from the ego's x to the interval the vehicle can reach; 0 inside it.
-    reach = np.maximum(np.maximum(lo - x_e, x_e - hi), 0.0)
-    return (reach - half[:, None] - half_e).min(axis=0)
+    ahead, behind = lo - x_e, x_e - hi
+    reach = np.maximum(np.maximum(ahead, behind), 0.0)
+    vx_e = v_e * np.cos(psi)
+    closing = np.where(ahead >= behind, vx_e - v_lo, v_hi - vx_e)
+    return (reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt).min(axis=0)
 
 
 class Predictor:
@@ -314,7 +323,7 @@ class Predictor:
         return alternatives
 
     def unmodelled_envelope(self, base, neighbours, lanes: set[int]):
-        """Reachable x-intervals of the vehicles on or beside the ego's lanes that are not modelled.
+        """Reachable x-intervals and speed bounds of the vehicles on or beside the ego's lanes that are not modelled.
 
         The model predicts N neighbours; a certificate must not claim a gap that
         an unmodelled vehicle could close. Each one is bounded by its hardest
@@ -336,7 +345,7 @@ class Predictor:
         hi = x0 + v0 * t + 0.5 * a_up * t ** 2
         # The widest x-extent a box of this size has at any heading.
         half = np.array([np.hypot(v.LENGTH, v.WIDTH) / 2 for v in others])
-        return lo, hi, half
+        return lo, hi, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None) -> None:
         """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego).
@@ -410,7 +419,7 @@ class Predictor:
         if jacobians:
             self.attach_jacobians(preds[:k], z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
         for pred in preds[:k]:
-            pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled)
+            pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled, self.spec.dt)
         return preds[:k]
 
     def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:

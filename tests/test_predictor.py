@@ -11,7 +11,7 @@ from shieldopt import scenario
 from shieldopt.fidelity import collect, table
 from shieldopt.compiled import compile_functions
 from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
-                             build_rollout, build_sensitivity, build_step, slot_size)
+                             VEHICLE_LENGTH, build_rollout, build_sensitivity, build_step, slot_size)
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
 from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_ins, predicted_target_lane
@@ -333,3 +333,20 @@ def test_a_late_cut_in_gets_a_branch_of_its_own(empty_env):
     pred.branches = pred.branches[:1]
     first_only = shield.assess(pred)
     assert both.margin < first_only.margin - 3.0  # 4.8 m against 10.5 m
+
+
+def test_the_unmodelled_bound_counts_the_step_highway_env_looks_ahead(empty_env):
+    # The bound on an unmodelled vehicle loses one step of its fastest closing, as the modelled
+    # gaps do: here a stopped car ahead of the ego at 20 m/s, every vehicle unmodelled.
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 100.0, 20.0)
+    ego.target_speed = 20.0
+    place(env, ("b", "c", 1), 140.0, 0.0, target_speed=0.0)
+    predictor = Predictor(7, n_neighbours=0)
+    snap = predictor.snapshot(env)
+    (pred,) = predictor.predict(snap, [1])
+    lo, _, half, v_lo, _ = snap.unmodelled
+    x_e, v_e = pred.traj[0, 0, 1], pred.traj[0, 3, 1]
+    assert v_lo[0, 0] == 0.0
+    expected = lo[0, 0] - x_e - half[0] - VEHICLE_LENGTH / 2 - v_e * predictor.spec.dt
+    assert pred.unmodelled_gap[0] == pytest.approx(expected, abs=1e-9)
