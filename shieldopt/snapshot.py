@@ -127,32 +127,25 @@ class RoadArrays:
         self.target_speed[i] = value
         self._target_speed[i] = float(value)
 
-    def firings(self, vehicle, dt: float, n_steps: int) -> list[int]:
-        """mobil_firings, kept: a snapshot asks for each car's several times."""
-        key = ("firings", id(vehicle), dt, n_steps)
-        if key not in self._cache:
-            self._cache[key] = mobil_firings(vehicle, dt, n_steps)
-        return self._cache[key]
-
     def kept(self, key, compute):
         """compute(), kept under `key` for the life of these arrays (the state they hold never changes)."""
         if key not in self._cache:
             self._cache[key] = compute()
         return self._cache[key]
 
+    def firings(self, vehicle, dt: float, n_steps: int) -> list[int]:
+        """mobil_firings, kept: a snapshot asks for each car's several times."""
+        return self.kept(("firings", id(vehicle), dt, n_steps), lambda: mobil_firings(vehicle, dt, n_steps))
+
     def first_decision(self, vehicle, network, dt: float, n_steps: int):
         """first_decision on the vehicle's firings, kept: the same for every target speed tried."""
-        key = ("first decision", id(vehicle), dt, n_steps)
-        if key not in self._cache:
-            self._cache[key] = first_decision(vehicle, network, dt, self.firings(vehicle, dt, n_steps))
-        return self._cache[key]
+        return self.kept(("first decision", id(vehicle), dt, n_steps),
+                         lambda: first_decision(vehicle, network, dt, self.firings(vehicle, dt, n_steps)))
 
     def reachable(self, network, lane_index, position) -> bool:
         """`network.get_lane(lane_index).is_reachable_from(position)`, kept."""
-        key = ("reachable", lane_index, float(position[0]), float(position[1]))
-        if key not in self._cache:
-            self._cache[key] = network.get_lane(lane_index).is_reachable_from(position)
-        return self._cache[key]
+        return self.kept(("reachable", lane_index, float(position[0]), float(position[1])),
+                         lambda: network.get_lane(lane_index).is_reachable_from(position))
 
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)
