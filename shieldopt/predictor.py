@@ -315,7 +315,7 @@ class Predictor:
                 for v in swayed:
                     if id(v) in alternatives:
                         continue
-                    alt = predicted_target_lane(v, arrays, index_of[id(v)], network, self.spec.dt, self.spec.n_steps)
+                    alt = predicted_target_lane(v, arrays, index_of[id(v)], network, dt, n_steps)
                     if tuple(alt[0]) != tuple(predicted[id(v)][0]):
                         alternatives[id(v)] = alt
         finally:
@@ -403,8 +403,9 @@ class Predictor:
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
         # The cut-in branches, in the same call, for the candidates that have them (a branch equal
         # to the main roll-out would change nothing).
-        owner = [c for c, a in enumerate(actions) for _ in snap.branches(a)]  # the candidate of each branch column
-        branch_params = [b for a in actions for b in snap.branches(a)]
+        owned = [(c, b) for c, a in enumerate(actions) for b in snap.branches(a)]
+        owner = [c for c, _ in owned]  # the candidate of each branch column
+        branch_params = [b for _, b in owned]
         columns = list(actions) + [actions[c] for c in owner]
         p = np.array([snap.params] * k + branch_params).T  # (n_p, columns)
         for c, a in enumerate(columns):
@@ -422,22 +423,22 @@ class Predictor:
             pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled, self.spec.dt)
         return preds[:k]
 
-    def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:
-        """The ego's accelerations per simulation step, (M, len(actions)): its own roll-out, the same as `predict`'s."""
+    def _ego_inputs(self, snap: Snapshot, actions: list[int], corrections: np.ndarray):
+        """The ego-only functions' inputs for these actions: its state, its EGO_PARAMS and u, one column each."""
         k = len(actions)
         u = np.asarray(corrections, dtype=float).reshape(self.spec.horizon, k)
         z = np.repeat(snap.z0[:4, None], k, axis=1)
-        p = np.array([snap.ego_targets[a][:2] for a in actions]).T
-        return mapped(self.fns, "sensitivity", k)(z, p, u)[1]
+        p = np.array([snap.ego_targets[a][:len(EGO_PARAMS)] for a in actions]).T
+        return z, p, u
+
+    def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:
+        """The ego's accelerations per simulation step, (M, len(actions)): its own roll-out, the same as `predict`'s."""
+        return mapped(self.fns, "sensitivity", len(actions))(*self._ego_inputs(snap, actions, corrections))[1]
 
     def add_jacobians(self, snap: Snapshot, preds: list[Prediction], actions: list[int],
                       corrections: np.ndarray) -> None:
         """Give predictions made without `jacobians` their Jacobians (the same as `predict` would)."""
-        k = len(actions)
-        u = np.asarray(corrections, dtype=float).reshape(self.spec.horizon, k)
-        z = np.repeat(snap.z0[:4, None], k, axis=1)
-        p = np.stack([snap.candidate_params(a)[:len(EGO_PARAMS)] for a in actions], axis=1)
-        self.attach_jacobians(preds, z, p, u)
+        self.attach_jacobians(preds, *self._ego_inputs(snap, actions, corrections))
 
     def attach_jacobians(self, preds: list[Prediction], z_ego, p_ego, u) -> None:
         """The ego's sensitivities; a prediction's branch shares them (the neighbours are held on their paths)."""

@@ -266,19 +266,19 @@ class Shield:
                          for a in ACTIONS}
         return self._qps[action]
 
-    def _solve(self, snap, actions: list[int], nominal=None) -> list[CandidateResult]:
+    def _solve(self, snap, actions: list[int], rollouts=None) -> list[CandidateResult]:
         """SQP over the correction u for each of `actions`, batched through the model.
 
-        `nominal`, optional: the actions' roll-outs at u = 0, already made.
+        `rollouts`, optional: the actions' roll-outs at u = 0, already made.
         """
         s = self.settings
         T, k = s.horizon, len(actions)
         per = self.predictor.spec.steps_per_action
         u_lin = np.zeros((T, k))
-        if nominal is None:
+        if rollouts is None:
             preds = self.predictor.predict(snap, actions, u_lin, jacobians=True)
         else:
-            preds = list(nominal)
+            preds = list(rollouts)
             self.predictor.add_jacobians(snap, preds, actions, u_lin)
         nominal = [self.assess(p) for p in preds]
         a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible

@@ -152,10 +152,7 @@ class RoadArrays:
 
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
-        key = (i, route, exclude)
-        if key not in self._cache:
-            self._cache[key] = self._search(i, route, exclude)
-        return self._cache[key]
+        return self.kept(("search", i, route, exclude), lambda: self._search(i, route, exclude))
 
     def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
         # A plain loop: on a road's 10-30 objects it is several times faster than numpy's masks.
@@ -189,13 +186,9 @@ class RoadArrays:
 
     def merging_onto(self, route: int) -> list[int]:
         """Indices of the vehicles changing lanes onto `route` from another route."""
-        key = ("merging", route)
-        if key not in self._cache:
-            self._cache[key] = [k for k, o in enumerate(self.objects)
-                                if is_kind(o, ControlledVehicle) and changing_lanes(o)
-                                and Geometry.route_of(o.target_lane_index) == route
-                                and Geometry.route_of(o.lane_index) != route]
-        return self._cache[key]
+        return self.kept(("merging", route), lambda: [
+            k for k, o in enumerate(self.objects) if is_kind(o, ControlledVehicle) and changing_lanes(o)
+            and Geometry.route_of(o.target_lane_index) == route and Geometry.route_of(o.lane_index) != route])
 
     def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
         """i's follower on `route` and its IDM acceleration behind i, with everyone at constant speed for t s.
@@ -203,10 +196,8 @@ class RoadArrays:
         Objects in `exclude` are not on `route` by then. (None, 0) if there is no
         follower; the acceleration is 0 behind a static object.
         """
-        key = ("follower", i, route, t, tuple(sorted(exclude)))
-        if key not in self._cache:
-            self._cache[key] = self._follower_at(i, route, t, exclude)
-        rear, x_i, x_rear = self._cache[key]
+        rear, x_i, x_rear = self.kept(("follower", i, route, t, tuple(sorted(exclude))),
+                                      lambda: self._follower_at(i, route, t, exclude))
         if rear is None or not self.is_vehicle[rear]:
             return rear, 0.0
         v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
