@@ -421,9 +421,10 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
     first firing, on today's state. When today's follower is the ego, whose
     plan decides the gap, the ego may also have yielded by then: braking at
     `ego_braking` [m/s²] while the neighbour holds its speed. A ramp vehicle
-    decides once it has entered the merge lane (`lane_at`). With `ego_leaves`
-    (the ego's plan changes lanes) the ego is no follower on the route it is
-    on; `leaving` maps the objects predicted to change route to the route they
+    decides once it has entered the merge lane (`lane_at`). The ego is no
+    follower on a route its plans do not end on: with `ego_leaves` (the plans
+    that change route) the route it is on and the ones no plan targets, else
+    every route but its own; `leaving` maps the objects predicted to change route to the route they
     leave, where they are no followers at a later firing.
     A follower that could itself have changed lanes by the firing (`may_leave`)
     may be gone: then the criterion is also judged on the one behind it.
@@ -454,8 +455,8 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
             if ((route not in ego_routes and Geometry.route_of(lane_then) not in ego_routes)
                     or not arrays.reachable(network, lane_index, position)):
                 continue
-            if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
-                                   today=fire == first):
+            if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_routes, ego_braking, ego_leaves,
+                                   leaving, today=fire == first):
                 found.append((lane_index, fire))
                 break
     return found
@@ -485,8 +486,8 @@ def possible_second_change(vehicle, arrays: RoadArrays, i: int, network, dt: flo
         route = Geometry.route_of(lane_index)
         if route not in ego_routes or route == origin:
             continue
-        if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_braking, ego_leaves, leaving,
-                               today=False):
+        if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_routes, ego_braking, ego_leaves,
+                               leaving, today=False):
             return lane_index, fire
     return None
 
@@ -503,12 +504,17 @@ def may_leave(vehicle, arrays: RoadArrays, before: int, dt: float) -> bool:
 
 
 def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: int, dt: float, ego_i: int,
-                        ego_braking: float, ego_leaves: bool, leaving: dict | None, today: bool) -> bool:
+                        ego_routes: set[int], ego_braking: float, ego_leaves: bool, leaving: dict | None,
+                        today: bool) -> bool:
     """Whether MOBIL's safety criterion for i's change onto `route` at step `fire` could pass (see possible_cut_ins)."""
     t = fire * dt
-    # Who is no follower on this route at the firing: those predicted to leave it, and the
-    # ego if its plan leaves it (then not even today).
-    ego_gone = ego_leaves and route == Geometry.route_of(arrays.objects[ego_i].lane_index)
+    # Who is no follower on this route at the firing: those predicted to leave it, and the ego
+    # if its plans do not end there (then not even today). highway-env counts a car on a lane
+    # within a metre of its edge, so an ego turning back from a half-made change is still on
+    # the lane it leaves; by the firing it may not be, and the change can pass (hard 1100098/75).
+    ego_route = Geometry.route_of(arrays.objects[ego_i].lane_index)
+    plan_routes = (ego_routes - {ego_route}) if ego_leaves else {ego_route}
+    ego_gone = route not in plan_routes
     gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
     _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
     rear_then, braking = arrays.follower_at(i, route, t, exclude=gone)

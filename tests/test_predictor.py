@@ -350,3 +350,31 @@ def test_the_unmodelled_bound_counts_the_step_highway_env_looks_ahead(empty_env)
     assert v_lo[0, 0] == 0.0
     expected = lo[0, 0] - x_e - half[0] - VEHICLE_LENGTH / 2 - v_e * predictor.spec.dt
     assert pred.unmodelled_gap[0] == pytest.approx(expected, abs=1e-9)
+
+
+def test_a_leader_may_leave_once_an_ego_turning_back_has_left_its_lane(empty_env):
+    # The ego is halfway into the upper lane, close behind a slower car on its own lane. highway-env
+    # counts the ego on both lanes (within a metre of the edge), so today MOBIL's safety criterion
+    # bars the car from moving up in front of it. An ego that turns back (LANE_RIGHT) has left the
+    # upper lane by the car's next firing, and the car may go: turning, its box reaches further back
+    # along x (hard seed 1100098, decision 75, refuted for want of this branch).
+    from shieldopt.shield import Shield
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 30.0, 8.4)
+    ego.position = ego.position + np.array([0.0, -1.9])
+    ego.heading = -0.2
+    ego.on_state_update()
+    ego.target_lane_index = ("b", "c", 0)
+    ego.target_speed = 10.0
+    assert tuple(ego.lane_index) == ("b", "c", 1)
+    car = place(env, ("b", "c", 1), 39.5, 7.1, target_speed=25.0)
+    car.timer = car.LANE_CHANGE_DELAY - 10 / env.unwrapped.config["simulation_frequency"]  # fires once, mid-horizon
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    slot = snap.neighbours.index(car)
+    keeps_route, slots_keeping = snap.branch(False)  # LANE_RIGHT: back to the ego's lane
+    _, slots_leaving = snap.branch(True)  # the other candidates: on into the upper lane
+    assert slot in slots_keeping and slot not in slots_leaving
+    spec = shield.predictor.spec
+    assert neighbour_params(snap, car, keeps_route)["switch_step"] == mobil_firings(car, spec.dt, spec.n_steps)[0]
