@@ -65,9 +65,12 @@ NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
-# obstacle, or an unmodelled vehicle driving at constant speed.
+# obstacle, or an unmodelled vehicle driving IDM behind its own leader (held at constant speed),
+# and, until `external_origin_until` [s], also behind its leader on the lane it is changing off.
 SLOT_PARAMS = ("external", "external_x", "external_speed", "external_target_speed",
-               "external_has_leader", "external_leader_x", "external_leader_speed")
+               "external_has_leader", "external_leader_x", "external_leader_speed",
+               "external_origin_until", "external_origin_has_leader", "external_origin_leader_x",
+               "external_origin_leader_speed", "external_origin_standstill", "external_origin_x_rate")
 
 
 def slot_size(n: int) -> int:
@@ -259,14 +262,24 @@ def _slot_candidate(slot, external_state, neighbours, nb, obstacle, me):
 
 
 def _external_step(slot, state, t, g: Geometry, dt: float):
-    """An unmodelled leader drives IDM along its lane behind its own leader, held at constant speed."""
+    """An unmodelled leader drives IDM along its lane behind its own leader, held at constant speed.
+
+    While it is still on the lane it changes off, MergeHDV.act takes the lower of IDM there
+    (with its standstill distance) and IDM on its new lane: a car merging off a queue creeps,
+    and, turned and steering hard, gains along x only `external_origin_x_rate` of its speed.
+    """
     n1 = slot.numel() - len(SLOT_PARAMS)
-    _, _, _, v0, has_leader, lead_x0, lead_v = (slot[n1 + k] for k in range(len(SLOT_PARAMS)))
+    q = dict(zip(SLOT_PARAMS, (slot[n1 + k] for k in range(len(SLOT_PARAMS)))))
     x, v = state
     me = (x, 0.0, 0.0, v)
-    acc = _clip(_idm(me, ca.fmin(v0, g.speed_limit), lead_x0 + lead_v * t - x, lead_v, has_leader > 0.5),
-                -IDM_ACC_MAX, IDM_ACC_MAX)
-    return x + v * dt, ca.fmax(v + acc * dt, 0.0)
+    v0 = ca.fmin(q["external_target_speed"], g.speed_limit)
+    lead_v, origin_v = q["external_leader_speed"], q["external_origin_leader_speed"]
+    acc = _idm(me, v0, q["external_leader_x"] + lead_v * t - x, lead_v, q["external_has_leader"] > 0.5)
+    acc_origin = _idm(me, v0, q["external_origin_leader_x"] + origin_v * t - x, origin_v,
+                      q["external_origin_has_leader"] > 0.5, standstill=q["external_origin_standstill"])
+    on_origin = t < q["external_origin_until"]
+    acc = _clip(ca.if_else(on_origin, ca.fmin(acc, acc_origin), acc), -IDM_ACC_MAX, IDM_ACC_MAX)
+    return x + v * ca.if_else(on_origin, q["external_origin_x_rate"], 1.0) * dt, ca.fmax(v + acc * dt, 0.0)
 
 
 def _leader(g, me, candidates, route):

@@ -18,8 +18,8 @@ from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import (RoadArrays, lane_change_conflict, mobil_weighs, possible_cut_ins,
-                                possible_second_change, predicted_target_lane)
+from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
+                                possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -120,6 +120,11 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
             target_speed = float(ego.index_to_speed(i))
         targets[action] = (target_speed, target_lane)
     return targets
+
+
+def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
+    """(present, x, speed) of a leader of an unmodelled vehicle, held at constant speed."""
+    return (0.0, 0.0, 0.0) if k is None else (1.0, arrays.x[k], arrays.speed[k])
 
 
 def unmodelled_gaps(pred: Prediction, envelope, dt: float) -> np.ndarray:
@@ -369,8 +374,28 @@ class Predictor:
             else:  # an unmodelled leader: IDM behind its own leader, held at constant speed
                 ahead, _ = arrays.neighbours(front, route)
                 slot[n + 1:] = (1.0, arrays.x[front], arrays.speed[front], arrays.target_speed[front],
-                                float(ahead is not None), arrays.x[ahead] if ahead is not None else 0.0,
-                                arrays.speed[ahead] if ahead is not None else 0.0)
+                                *_leader_entries(arrays, ahead), *self._origin_entries(arrays, front, route))
+
+    def _origin_entries(self, arrays, k: int, route: int) -> tuple:
+        """An unmodelled leader's origin-lane entries (SLOT_PARAMS): how long [s] it stays on the
+        lane it is changing off, at its lateral speed; its leader and standstill distance there;
+        and its speed's share along x meanwhile, with the bicycle model's slip angle at its last
+        steering (held: a slow car turning off a queue steers hard for a second or more)."""
+        v = arrays.objects[k]
+        origin = Geometry.route_of(v.lane_index)
+        if not changing_lanes(v) or origin == route:
+            return (0.0, 0.0, 0.0, 0.0, IDM_DISTANCE_WANTED, 1.0)
+        g, x, y = self.geometry, arrays.x[k], arrays.y[k]
+        toward = math.copysign(1.0, centre_y(g, x, Geometry.route_of(v.target_lane_index)) - centre_y(g, x, origin))
+        # highway-env moves it to the new lane once nearer that lane's centre: half a lane width out.
+        to_go = g.lane_width / 2 - toward * (y - centre_y(g, x, origin))
+        v_lat = toward * arrays.speed[k] * math.sin(arrays.heading[k])
+        horizon_s = self.spec.n_steps * self.spec.dt
+        until = min(to_go / v_lat, horizon_s) if v_lat > 1e-6 else horizon_s
+        ahead, _ = arrays.neighbours(k, origin)
+        standstill = v.standstill_changing_off(v.lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
+        slip = math.atan(0.5 * math.tan(float(getattr(v, "action", {}).get("steering", 0.0))))
+        return (max(until, 0.0), *_leader_entries(arrays, ahead), standstill, math.cos(arrays.heading[k] + slip))
 
     def select_neighbours(self, base, target_lanes: set[int]) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.

@@ -53,7 +53,6 @@ class MarginQP:
         pattern[self.rows["term"], :horizon] = True
         pattern[self.rows["cap"], horizon] = True
         cols, rows = np.nonzero(pattern.T)  # column by column, rows ascending: CSC data order
-        self._rows_idx, self._cols_idx = rows, cols
         indptr = np.r_[0, np.cumsum(pattern.sum(axis=0))]
         A = sp.csc_matrix((np.ones(len(rows)), rows, indptr), shape=(n_rows, nz))
         P = sp.csc_matrix(sp.diags(np.r_[np.full(horizon, epsilon), 0.0]))
@@ -62,43 +61,46 @@ class MarginQP:
         self.n_rows, self.nz = n_rows, nz
         self.solver = osqp.OSQP()
         self.solver.setup(P, q, A, -np.full(n_rows, INF), np.full(n_rows, INF), **settings)
-        self._dense = np.zeros((n_rows, nz))
+        # In CSC order each u column holds the gap, acceleration and terminal rows, in that order
+        # (the cap row uses t only); the t column, ones on the gap rows and the cap row.
+        self._u_rows = np.zeros((n_gap + n_acc + n_term, horizon))
+        self._values = np.ones(len(rows))
+        self._n_u_values = horizon * len(self._u_rows)
+        self._lo = np.full(n_rows, -INF)
+        self._hi = np.full(n_rows, INF)
+        self._hi[self.rows["cap"]] = 0.0  # set to t_cap at each solve
+        # OSQP's update() clips infinite bounds to its own infinity on every call; do it once here.
+        self._osqp_inf = float(self.solver.constant("OSQP_INFTY"))
 
     def solve(self, gaps, jac_gaps, active, a_lin, jac_a, a_lo, a_hi, t_cap, slack, jac_slack, constrained,
               u_lin) -> QPResult:
         """Update the program at the linearisation point ū = `u_lin` and solve it."""
-        T = self.T
-        dense = self._dense
-        dense[:] = 0.0
-        lo = np.full(self.n_rows, -INF)
-        hi = np.full(self.n_rows, INF)
-
+        T, n_gap, n_acc = self.T, self.J * self.M, self.M
+        lo, hi = self._lo, self._hi
         # Rows that do not apply keep their coefficients and get infinite bounds: zeroing them
         # would change the numerics of the factorisation from one update to the next.
-        g = self.rows["gap"]
         jg = jac_gaps.reshape(-1, T)  # (J·M, T), object-major
-        mask = active.reshape(-1)
-        dense[g, :T] = -jg
-        dense[g, T] = 1.0
-        hi[g] = np.where(mask, gaps.reshape(-1) - jg @ u_lin, INF)
-
-        a = self.rows["acc"]
-        dense[a, :T] = jac_a
+        u_rows = self._u_rows
+        np.negative(jg, out=u_rows[:n_gap])
+        u_rows[n_gap:n_gap + n_acc] = jac_a
+        u_rows[n_gap + n_acc:] = jac_slack
+        hi[self.rows["gap"]] = np.where(active.reshape(-1), gaps.reshape(-1) - jg @ u_lin, INF)
         offset = a_lin - jac_a @ u_lin
-        lo[a], hi[a] = a_lo - offset, a_hi - offset
-
-        dense[self.rows["cap"], T] = 1.0
+        acc = self.rows["acc"]
+        lo[acc], hi[acc] = a_lo - offset, a_hi - offset
         hi[self.rows["cap"]] = t_cap
+        lo[self.rows["term"]] = np.where(constrained, jac_slack @ u_lin - slack, -INF)
 
-        s = self.rows["term"]
-        dense[s, :T] = jac_slack
-        lo[s] = np.where(constrained, jac_slack @ u_lin - slack, -INF)
-
-        values = dense[self._rows_idx, self._cols_idx]
+        values = self._values
+        values[:self._n_u_values] = u_rows.T.ravel()
         if not (np.all(np.isfinite(values)) and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):
             return QPResult("non-finite problem data", np.zeros(T), -INF, 0, 0.0)
         start = time.perf_counter()
-        self.solver.update(Ax=values, l=lo, u=hi)
+        # Straight to the extension: the wrapper's update() re-reads OSQP's infinity and keeps
+        # data for derivatives, which this shield never asks for (pinned: osqp 1.1).
+        inf = self._osqp_inf
+        self.solver._solver.update_data_vec(q=None, l=np.maximum(lo, -inf), u=np.minimum(hi, inf))
+        self.solver._solver.update_data_mat(P_x=None, P_i=None, A_x=values, A_i=None)
         result = self.solver.solve(raise_error=False)
         elapsed_ms = (time.perf_counter() - start) * 1e3
         info = result.info

@@ -378,3 +378,26 @@ def test_a_leader_may_leave_once_an_ego_turning_back_has_left_its_lane(empty_env
     assert slot in slots_keeping and slot not in slots_leaving
     spec = shield.predictor.spec
     assert neighbour_params(snap, car, keeps_route)["switch_step"] == mobil_firings(car, spec.dt, spec.n_steps)[0]
+
+
+def test_an_unmodelled_car_merging_off_a_queue_still_brakes_for_it(empty_env):
+    # The car merging ahead of the modelled one is still on the merge lane, a stopped car just ahead
+    # of it there: MergeHDV.act takes the lower of IDM on both lanes, so it creeps until it is over
+    # the lane line. Were it free to speed up, the modelled car behind it would brake too little
+    # in the model (hard seed 1100098, decision 75: 0.55 m too far ahead after 1.4 s). Here 0.57 m
+    # without it; 0.11 m with it, from the relative speed IDM projects on the turned car's heading.
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 10.0, 8.0)
+    ahead = place(env, ("b", "c", 1), 20.0, 7.0, target_speed=25.0, enable_lane_change=False)
+    merging = place(env, scenario.MERGE_LANE, 40.0, 1.3, target_speed=25.0)
+    merging.position = merging.position + np.array([0.0, -1.0])
+    merging.heading = -0.5
+    merging.target_lane_index = ("b", "c", 1)
+    place(env, scenario.MERGE_LANE, 47.0, 0.0, target_speed=0.0, enable_lane_change=False)  # the queue
+    predictor = Predictor(7, n_neighbours=1)
+    snap = predictor.snapshot(env)
+    assert snap.neighbours == [ahead]
+    (pred,) = predictor.predict(snap, [1])
+    i = env.unwrapped.road.vehicles.index(ahead)
+    errors = [abs(pred.traj[1, 0, m] - road.vehicles[i].position[0]) for m, road, _ in simulate_plan(env, 1, None, 7)]
+    assert max(errors) < 0.15
