@@ -386,16 +386,17 @@ class Predictor:
         if not changing_lanes(v) or origin == route:
             return (0.0, 0.0, 0.0, 0.0, IDM_DISTANCE_WANTED, 1.0)
         g, x, y = self.geometry, arrays.x[k], arrays.y[k]
+        slip = math.atan(0.5 * math.tan(float(getattr(v, "action", {}).get("steering", 0.0))))
+        course = arrays.heading[k] + slip  # the bicycle model's direction of travel
         toward = math.copysign(1.0, centre_y(g, x, Geometry.route_of(v.target_lane_index)) - centre_y(g, x, origin))
         # highway-env moves it to the new lane once nearer that lane's centre: half a lane width out.
         to_go = g.lane_width / 2 - toward * (y - centre_y(g, x, origin))
-        v_lat = toward * arrays.speed[k] * math.sin(arrays.heading[k])
+        v_lat = toward * arrays.speed[k] * math.sin(course)
         horizon_s = self.spec.n_steps * self.spec.dt
         until = min(to_go / v_lat, horizon_s) if v_lat > 1e-6 else horizon_s
         ahead, _ = arrays.neighbours(k, origin)
         standstill = v.standstill_changing_off(v.lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
-        slip = math.atan(0.5 * math.tan(float(getattr(v, "action", {}).get("steering", 0.0))))
-        return (max(until, 0.0), *_leader_entries(arrays, ahead), standstill, math.cos(arrays.heading[k] + slip))
+        return (max(until, 0.0), *_leader_entries(arrays, ahead), standstill, math.cos(course))
 
     def select_neighbours(self, base, target_lanes: set[int]) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.
