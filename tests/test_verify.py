@@ -96,3 +96,28 @@ def test_the_default_policy_is_the_shipped_agent(tmp_path, monkeypatch):
     monkeypatch.setitem(verify_mod.SHIPPED_POLICIES, "safe-sacd", tmp_path / "gone.pt")
     with pytest.raises(ValueError, match="missing from the installation"):
         verify_mod.load_policy("safe-sacd")
+
+
+def test_a_traced_refutation_holds_now():
+    # Hard seed 1100098, decision 75 of the 300-episode re-check (random policy), refuted until the
+    # model let the ego's leader leave once the ego had turned back (branches) and made its
+    # unmodelled leader, merging off a queue, creep (model): 2.40 m claimed, 0.43 m simulated.
+    from shieldopt.wrapper import ShieldWrapper
+    policy = verify_mod.load_policy("random")
+    shield = Shield("optimisation", 7)
+    checked = []
+
+    def on_decision(env, decision):
+        cert = decision.certificate.to_dict()
+        if cert["step"] == 75:
+            checked.append((cert, recheck(env, cert, shield.settings.lateral_margin)))
+
+    env = ShieldWrapper(shieldopt.make_env("hard"), shield, on_decision=on_decision)
+    rng = np.random.default_rng(1100098)
+    obs, _ = env.reset(seed=1100098)
+    while not checked:
+        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
+        assert not (terminated or truncated)
+    cert, result = checked[0]
+    assert cert["certified"] and not result.violated
+    assert result.min_gap > 1.0
