@@ -60,8 +60,10 @@ NOT_ZERO = 1e-2  # highway_env.utils.not_zero's epsilon
 UPPER, LOWER, RAMP = 0, 1, 2
 
 # Parameters of each neighbour, in this order.
+# `first_route`: the route the car is on at the start, when a branch's first change is already
+# under way (a second change: origin_route is the lane the first one leads to); else origin_route.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
-                    "present", "crashed", "origin_standstill")
+                    "present", "crashed", "origin_standstill", "first_route", "first_standstill")
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
@@ -349,9 +351,16 @@ def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
         origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
         acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
         acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
+        own = _lane_distances(g, me)
+        # A second change's first one is under way from the start: until the car is nearer the lane
+        # it heads for, it also brakes for the leader on the lane it is leaving (ego, neighbours, obstacle).
+        first_leader = _leader(g, me, [ego_cand] + others, q["first_route"])
+        still_first = ca.logic_and(ca.fabs(q["first_route"] - q["origin_route"]) > 0.5,
+                                   _pick(q["first_route"], *own) < _pick(q["origin_route"], *own))
+        acc_keep = ca.if_else(still_first, ca.fmin(acc_keep, _idm(me, v0, *first_leader,
+                                                                  standstill=q["first_standstill"])), acc_keep)
         # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
         # also brakes for the origin lane's leader, at its own standstill distance there.
-        own = _lane_distances(g, me)
         nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
         acc_origin = _idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
         acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))

@@ -363,7 +363,12 @@ class Predictor:
         # A change off the ramp route is a change off the merge lane, even if the car is not on it yet.
         changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else origin_lane
         standstill = v.standstill_changing_off(changing_off) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
-        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill)
+        first = Geometry.route_of(v.lane_index)  # differs from origin in a second change only
+        leaving_first = scenario.MERGE_LANE if first == RAMP else v.lane_index
+        first_standstill = (v.standstill_changing_off(leaving_first) if isinstance(v, MergeHDV)
+                            else IDM_DISTANCE_WANTED)
+        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill,
+                        first, first_standstill)
         for r, route in enumerate((origin, target)):
             front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]

@@ -401,3 +401,36 @@ def test_an_unmodelled_car_merging_off_a_queue_still_brakes_for_it(empty_env):
     i = env.unwrapped.road.vehicles.index(ahead)
     errors = [abs(pred.traj[1, 0, m] - road.vehicles[i].position[0]) for m, road, _ in simulate_plan(env, 1, None, 7)]
     assert max(errors) < 0.15
+
+
+def test_a_second_change_branch_brakes_for_the_lane_its_first_change_leaves(empty_env):
+    # A car changing off the merge lane close behind the obstacle: highway-env brakes it for the
+    # obstacle until it is over the lane line. A branch that gives it a second change heads for
+    # the lower lane from the start (origin_route) and must still brake for the merge lane it is
+    # on (first_route; hard seed 1100002, decision 31: 7.76 m claimed, 6.79 m simulated).
+    env = empty_env
+    move_ego(env, ("b", "c", 0), 10.0, 8.0)
+    car = place(env, scenario.MERGE_LANE, 66.0, 6.0, target_speed=25.0)
+    car.target_lane_index = ("b", "c", 1)
+    predictor = Predictor(7, n_neighbours=1)
+    snap = predictor.snapshot(env)
+    assert snap.neighbours == [car]
+    q = neighbour_params(snap, car)
+    assert q["origin_route"] == q["first_route"] == RAMP
+    base = len(EGO_PARAMS)
+    branch = snap.params.copy()
+    # The second change's parameters, its own change put past the horizon: only the first one runs.
+    for name, value in (("origin_route", LOWER), ("target_route", UPPER), ("switch_step", predictor.spec.n_steps)):
+        branch[base + NEIGHBOUR_PARAMS.index(name)] = value
+    i = env.unwrapped.road.vehicles.index(car)
+    simulated = [road.vehicles[i].position[0] for _, road, _ in simulate_plan(env, 1, None, 7)]
+
+    def worst_error(params):
+        snap.params = params
+        (pred,) = predictor.predict(snap, [1])
+        return max(abs(pred.traj[1, 0, m + 1] - x) for m, x in enumerate(simulated))
+
+    assert worst_error(branch) < 0.05
+    without = branch.copy()
+    without[base + NEIGHBOUR_PARAMS.index("first_route")] = LOWER  # as before: no braking for the merge lane
+    assert worst_error(without) > 0.5
