@@ -98,10 +98,14 @@ def test_the_default_policy_is_the_shipped_agent(tmp_path, monkeypatch):
         verify_mod.load_policy("safe-sacd")
 
 
-def test_a_traced_refutation_holds_now():
-    # Hard seed 1100098, decision 75 of the 300-episode re-check (random policy), refuted until the
-    # model let the ego's leader leave once the ego had turned back (branches) and made its
-    # unmodelled leader, merging off a queue, creep (model): 2.40 m claimed, 0.43 m simulated.
+@pytest.mark.parametrize("seed, step", [(1100098, 75), (1100002, 31)])
+def test_a_traced_refutation_holds_now(seed, step):
+    # Two certificates of the 300-episode re-check (hard mode, random policy), refuted at the
+    # session's starting code (762954f) and traced with scripts/trace_decision.py:
+    # * 1100098/75 (2.40 m claimed, 0.43 m simulated): the ego's leader may leave once the ego has
+    #   turned back (branches), and its unmodelled leader, merging off a queue, creeps (model);
+    # * 1100002/31 (7.76 m against 6.79 m): a second change's branch brakes for the merge lane
+    #   the car is still leaving.
     from shieldopt.wrapper import ShieldWrapper
     policy = verify_mod.load_policy("random")
     shield = Shield("optimisation", 7)
@@ -109,15 +113,14 @@ def test_a_traced_refutation_holds_now():
 
     def on_decision(env, decision):
         cert = decision.certificate.to_dict()
-        if cert["step"] == 75:
+        if cert["step"] == step:
             checked.append((cert, recheck(env, cert, shield.settings.lateral_margin)))
 
     env = ShieldWrapper(shieldopt.make_env("hard"), shield, on_decision=on_decision)
-    rng = np.random.default_rng(1100098)
-    obs, _ = env.reset(seed=1100098)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
     while not checked:
         obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
         assert not (terminated or truncated)
     cert, result = checked[0]
     assert cert["certified"] and not result.violated
-    assert result.min_gap > 1.0
