@@ -122,6 +122,16 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
     return targets
 
 
+def _standstill_off(v, lane_index) -> float:
+    """IDM's standstill distance for v while it changes lanes off `lane_index` (MergeHDV's is shorter off the merge lane)."""
+    return v.standstill_changing_off(lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
+
+
+def _lanes_beside(lanes: set[int]) -> set[int]:
+    """The lane numbers `lanes` and the ones next to them."""
+    return {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
+
+
 def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
     """(present, x, speed) of a leader of an unmodelled vehicle, held at constant speed."""
     return (0.0, 0.0, 0.0) if k is None else (1.0, arrays.x[k], arrays.speed[k])
@@ -336,7 +346,7 @@ class Predictor:
         stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
         """
         ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
-        near_lanes = {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
+        near_lanes = _lanes_beside(lanes)
         others = [v for v in base.road.vehicles if v is not ego and id(v) not in modelled
                   and scenario.lane_number(v.lane_index) in near_lanes]
         if not others:
@@ -362,13 +372,10 @@ class Predictor:
         origin, target = Geometry.route_of(origin_lane), Geometry.route_of(target_lane)
         # A change off the ramp route is a change off the merge lane, even if the car is not on it yet.
         changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else origin_lane
-        standstill = v.standstill_changing_off(changing_off) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
         first = Geometry.route_of(v.lane_index)  # differs from origin in a second change only
         leaving_first = scenario.MERGE_LANE if first == RAMP else v.lane_index
-        first_standstill = (v.standstill_changing_off(leaving_first) if isinstance(v, MergeHDV)
-                            else IDM_DISTANCE_WANTED)
-        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed), standstill,
-                        first, first_standstill)
+        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed),
+                        _standstill_off(v, changing_off), first, _standstill_off(v, leaving_first))
         for r, route in enumerate((origin, target)):
             front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]
@@ -400,8 +407,7 @@ class Predictor:
         horizon_s = self.spec.n_steps * self.spec.dt
         until = min(to_go / v_lat, horizon_s) if v_lat > 1e-6 else horizon_s
         ahead, _ = arrays.neighbours(k, origin)
-        standstill = v.standstill_changing_off(v.lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
-        return (max(until, 0.0), *_leader_entries(arrays, ahead), standstill, math.cos(course))
+        return (max(until, 0.0), *_leader_entries(arrays, ahead), _standstill_off(v, v.lane_index), math.cos(course))
 
     def select_neighbours(self, base, target_lanes: set[int]) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.
@@ -412,7 +418,7 @@ class Predictor:
         """
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
-        near_lanes = {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
+        near_lanes = _lanes_beside(lanes)
         x_e, y_e = ego.position
         near = [v for v in base.road.vehicles if v is not ego
                 and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
