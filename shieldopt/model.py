@@ -302,13 +302,15 @@ def _leader(g, me, candidates, route):
     return best_d, best_v, found > 0.5
 
 
-def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
+def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.Function:
     """step(s, p, u_m, m) -> (s_next, gaps, dy, a_ego): one simulation step of the roll-out.
 
     s: the vehicles' states [x, y, heading, speed], the ego then each neighbour
     (4·(N+1)), then the unmodelled leaders' [x, speed], two slots per neighbour
     (4·N). u_m: the ego's correction during this step; m: the step's index.
     It does not depend on the horizon, so one compiled step serves every T_n.
+    Without `second_changes`, it ignores `first_route` and `first_standstill`: the
+    same results wherever every first_route equals its origin_route, for less work.
     """
     n, dt = spec.n_neighbours, spec.dt
     n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
@@ -354,11 +356,12 @@ def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
         own = _lane_distances(g, me)
         # A second change's first one is under way from the start: until the car is nearer the lane
         # it heads for, it also brakes for the leader on the lane it is leaving (ego, neighbours, obstacle).
-        first_leader = _leader(g, me, [ego_cand] + others, q["first_route"])
-        still_first = ca.logic_and(ca.fabs(q["first_route"] - q["origin_route"]) > 0.5,
-                                   _pick(q["first_route"], *own) < _pick(q["origin_route"], *own))
-        acc_keep = ca.if_else(still_first, ca.fmin(acc_keep, _idm(me, v0, *first_leader,
-                                                                  standstill=q["first_standstill"])), acc_keep)
+        if second_changes:
+            first_leader = _leader(g, me, [ego_cand] + others, q["first_route"])
+            still_first = ca.logic_and(ca.fabs(q["first_route"] - q["origin_route"]) > 0.5,
+                                       _pick(q["first_route"], *own) < _pick(q["origin_route"], *own))
+            acc_keep = ca.if_else(still_first, ca.fmin(acc_keep, _idm(me, v0, *first_leader,
+                                                                      standstill=q["first_standstill"])), acc_keep)
         # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
         # also brakes for the origin lane's leader, at its own standstill distance there.
         nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
@@ -388,7 +391,7 @@ def build_step(spec: ModelSpec, g: Geometry) -> ca.Function:
         row_gap.append(_swept_gap(x - ego[0], vx - ego_velocity[0], ex_e + ex, dt))
         row_clear.append(_swept_gap(y - ego[1], vy - ego_velocity[1], ey_e + ey, dt))
     s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
-    return ca.Function("step", [s_sym, p_sym, u_m, m],
+    return ca.Function("step" if second_changes else "step_one_change", [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],
                        ["s", "p", "u_m", "m"], ["s_next", "gaps", "dy", "a_ego"], {"cse": True})
 
@@ -422,7 +425,7 @@ def external_indices(n: int) -> list[int]:
     return idx
 
 
-def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function) -> ca.Function:
+def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: str = "rollout") -> ca.Function:
     """rollout(z0, p, u) -> (traj, gaps, dy, a_ego, terminal, dy_target), `step` applied M times.
 
     z0: [x, y, heading, speed] of the ego, then of each neighbour: (4·(N+1),).
@@ -450,7 +453,7 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function) -> ca.
         dys.append(dy)
         a_ego.append(acc)
     terminal, dy_target = final(s[:nz], p)
-    return ca.Function("rollout", [z0, p, u],
+    return ca.Function(name, [z0, p, u],
                        [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego),
                         terminal, dy_target],
                        ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego", "terminal", "dy_target"])
@@ -495,18 +498,31 @@ def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
 @dataclass(frozen=True)
 class Functions:
     rollout: ca.Function  # (z0, p, u) -> traj, gaps, dy, a_ego, terminal, dy_target
+    rollout_one_change: ca.Function  # the same for columns without a second lane change (build_step)
     sensitivity: ca.Function  # (z_ego, p_ego, u) -> ego x, a, final v, and their Jacobians
     maps: dict  # (name, K) -> the function mapped over K candidates
 
 
 @lru_cache(maxsize=16)
 def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
-    """Build (once per process and configuration) the roll-out and the ego sensitivities."""
+    """Build (once per process and configuration) the roll-outs and the ego sensitivities."""
     # The whole roll-out loop in C, not only its step: CasADi's virtual machine would otherwise
     # run the loop around the compiled step, at a cost per call.
-    (rollout,) = compile_functions([build_rollout(spec, build_step(spec, geometry), build_final(spec, geometry))])
+    final = build_final(spec, geometry)
+    rollout, rollout_one_change = compile_functions([
+        build_rollout(spec, build_step(spec, geometry), final),
+        build_rollout(spec, build_step(spec, geometry, second_changes=False), final, name="rollout_one_change")])
     (sensitivity,) = compile_functions([build_sensitivity(spec, geometry)])
-    return Functions(rollout, sensitivity, {})
+    return Functions(rollout, rollout_one_change, sensitivity, {})
+
+
+def second_change_columns(p: np.ndarray, n: int) -> np.ndarray:
+    """Which columns of p (n_p, K) make some neighbour change lanes twice (first_route != origin_route)."""
+    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    bases = n_ego + np.arange(n) * (n_nb + 2 * n_slot)
+    first = p[bases + NEIGHBOUR_PARAMS.index("first_route")]
+    origin = p[bases + NEIGHBOUR_PARAMS.index("origin_route")]
+    return np.any(first != origin, axis=0)
 
 
 class BufferedFunction:

@@ -17,7 +17,7 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
-                             slot_size, split_rollouts)
+                             second_change_columns, slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
@@ -449,16 +449,26 @@ class Predictor:
             p[0, c], p[1, c] = snap.ego_targets[a][:2]
         if owner:
             u = np.hstack([u, u[:, owner]])
-        n_cols = len(columns)
-        z = np.repeat(snap.z0[:, None], n_cols, axis=1)
-        preds = split_rollouts(mapped(self.fns, "rollout", n_cols)(z, p, u), n_cols, self.n_neighbours + 1, m)
+        preds = self._rollouts(snap.z0, p, u)
         for c, branch in zip(owner, preds[k:]):
             preds[c].branches.append(branch)
         if jacobians:
-            self.attach_jacobians(preds[:k], z[:4, :k], p[:len(EGO_PARAMS), :k], u[:, :k])
+            self.attach_jacobians(preds[:k], np.repeat(snap.z0[:4, None], k, axis=1), p[:len(EGO_PARAMS), :k], u[:, :k])
         for pred in preds[:k]:
             pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled, self.spec.dt)
         return preds[:k]
+
+    def _rollouts(self, z0: np.ndarray, p: np.ndarray, u: np.ndarray) -> list[Prediction]:
+        """Roll out each column of p and u from z0; columns without a second lane change on the cheaper function."""
+        second = second_change_columns(p, self.n_neighbours)
+        preds = [None] * p.shape[1]
+        for name, cols in (("rollout", np.flatnonzero(second)), ("rollout_one_change", np.flatnonzero(~second))):
+            if cols.size:
+                z = np.repeat(z0[:, None], cols.size, axis=1)
+                outs = mapped(self.fns, name, cols.size)(z, p[:, cols], u[:, cols])
+                for c, pred in zip(cols, split_rollouts(outs, cols.size, self.n_neighbours + 1, self.spec.n_steps)):
+                    preds[c] = pred
+        return preds
 
     def _ego_inputs(self, snap: Snapshot, actions: list[int], corrections: np.ndarray):
         """The ego-only functions' inputs for these actions: its state, its EGO_PARAMS and u, one column each."""

@@ -11,6 +11,15 @@ For one candidate action, with z = [u_0 .. u_{T-1}, t]:
 linearised at ū. Rows that do not apply (no lateral overlap, no terminal condition)
 are switched off through infinite bounds, so the sparsity pattern never
 changes: OSQP is set up once and then only `update`d and warm-started.
+
+Warm start. A first solve at a new state starts from a guess built from the
+data, not from whatever this instance solved last: u = ū, t = the smallest
+active gap (or t_cap), and a unit dual on that row, which is the exact optimum
+when nothing else binds. A re-solve in the same SQP starts from OSQP's last
+iterate. Replayed on 675 QPs captured from the shield, this with α = 1 and a
+termination check every 10 iterations (instead of 1.6 and 25) halves OSQP's
+iterations: 118 against 237 on first solves, 71 against 115 on re-solves, in the
+mean. It also makes a decision independent of the ones before it.
 """
 
 from __future__ import annotations
@@ -71,10 +80,27 @@ class MarginQP:
         self._hi[self.rows["cap"]] = 0.0  # set to t_cap at each solve
         # OSQP's update() clips infinite bounds to its own infinity on every call; do it once here.
         self._osqp_inf = float(self.solver.constant("OSQP_INFTY"))
+        self._x0, self._y0 = np.zeros(nz), np.zeros(n_rows)
+
+    def _guess(self, gap_hi: np.ndarray, t_cap: float, u_lin: np.ndarray) -> None:
+        """x0 = [ū, smallest gap or t_cap], y0 = a unit dual on the row that gives it."""
+        k = int(np.argmin(gap_hi))
+        x0, y0 = self._x0, self._y0
+        x0[:self.T] = u_lin
+        y0[:] = 0.0
+        if gap_hi[k] < t_cap:
+            x0[self.T] = gap_hi[k]
+            y0[k] = 1.0
+        else:
+            x0[self.T] = t_cap
+            y0[self.rows["cap"].start] = 1.0
 
     def solve(self, gaps, jac_gaps, active, a_lin, jac_a, a_lo, a_hi, t_cap, slack, jac_slack, constrained,
-              u_lin) -> QPResult:
-        """Update the program at the linearisation point ū = `u_lin` and solve it."""
+              u_lin, fresh: bool = True) -> QPResult:
+        """Update the program at the linearisation point ū = `u_lin` and solve it.
+
+        `fresh`: start from the guess (see the module's doc) rather than from the last solve.
+        """
         T, n_gap, n_acc = self.T, self.J * self.M, self.M
         lo, hi = self._lo, self._hi
         # Rows that do not apply keep their coefficients and get infinite bounds: zeroing them
@@ -93,20 +119,25 @@ class MarginQP:
 
         values = self._values
         values[:self._n_u_values] = u_rows.T.ravel()
-        if not (np.all(np.isfinite(values)) and not np.any(np.isnan(lo)) and not np.any(np.isnan(hi))):
+        if not (np.isfinite(values).all() and not np.isnan(lo).any() and not np.isnan(hi).any()):
             return QPResult("non-finite problem data", np.zeros(T), -INF, 0, 0.0)
         start = time.perf_counter()
         # Straight to the extension: the wrapper's update() re-reads OSQP's infinity and keeps
-        # data for derivatives, which this shield never asks for (pinned: osqp 1.1).
+        # data for derivatives, and its solve() copies every info field; this shield needs
+        # none of that (pinned: osqp 1.1).
         inf = self._osqp_inf
-        self.solver._solver.update_data_vec(q=None, l=np.maximum(lo, -inf), u=np.minimum(hi, inf))
-        self.solver._solver.update_data_mat(P_x=None, P_i=None, A_x=values, A_i=None)
-        result = self.solver.solve(raise_error=False)
+        ext = self.solver._solver
+        ext.update_data_vec(q=None, l=np.maximum(lo, -inf), u=np.minimum(hi, inf))
+        ext.update_data_mat(P_x=None, P_i=None, A_x=values, A_i=None)
+        if fresh:
+            self._guess(hi[self.rows["gap"]], t_cap, u_lin)
+            ext.warm_start(self._x0, self._y0)
+        ext.solve()
         elapsed_ms = (time.perf_counter() - start) * 1e3
-        info = result.info
-        x = np.asarray(result.x if result.x is not None else np.full(self.nz, np.nan), dtype=float)
+        info = ext.info
         status = info.status
-        if status == "solved" and not np.all(np.isfinite(x)):
+        x = np.array(ext.solution.x, dtype=float)
+        if status == "solved" and not np.isfinite(x).all():
             status = "solved with non-finite solution"
         return QPResult(status=status, u=x[:T].copy(), t=float(x[T]), iterations=int(info.iter),
                         solve_ms=elapsed_ms)

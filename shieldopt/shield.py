@@ -10,8 +10,8 @@
   its nominal roll-out is certified. Otherwise each candidate action gets a
   small QP over an acceleration correction u that maximises its minimum gap,
   under acceleration bounds and a terminal safe-stop constraint, linearised
-  from the CasADi model and re-checked on the nonlinear model (a few SQP
-  iterations). The proposed action is kept if certified; else the certified
+  from the CasADi model and re-checked on the nonlinear model (SQP iterations,
+  `sqp_iterations`; the terminal condition re-solved on a chord, `_solve_qp`). The proposed action is kept if certified; else the certified
   action with the largest margin; else the fallback: the candidate whose
   predicted collision comes latest (then the largest gap), braking at a_min,
   uncertified. The shield never raises on a bad state.
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -32,6 +32,7 @@ from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
 KINDS = ("heuristic", "optimisation")
+CHORD_RESOLVES = 2  # at most this many re-solves on a chord of the terminal condition (Shield._solve_qp)
 ACTIONS = tuple(scenario.ACTIONS)
 
 
@@ -49,7 +50,7 @@ class ShieldSettings:
     a_max: float = 3.0  # highest total ego acceleration a correction may ask for [m/s²]
     leader_braking: float = 6.0  # braking a leader is assumed capable of, b_j [m/s²]
     follower_braking: float = 6.0  # braking a follower the ego moves in front of is assumed capable of [m/s²]
-    sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
+    sqp_iterations: int = 1  # SQP iterations per candidate, each re-linearised at the last solution
     backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
     tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
     osqp_max_iter: int = 1000
@@ -104,6 +105,7 @@ class _Assessment:
     slack: np.ndarray
     gaps: np.ndarray  # per object and step, the worst over the branches [m]
     jac_gaps: np.ndarray | None  # their Jacobians with respect to u
+    source: np.ndarray | None  # per object and step, the roll-out each gap is from (0 main, b branch b); None: all main
 
     def collision_free(self, d_min: float) -> bool:
         """No predicted gap below d_min (the heuristic shield's test)."""
@@ -164,10 +166,12 @@ class Shield:
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
         slack, constrained = self.terminal_slack(pred, overlap)
-        for b in pred.branches:
+        source = None
+        for i, b in enumerate(pred.branches, start=1):
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
+            source = np.where(use_b, i, 0 if source is None else source)
             if jac is not None:
                 jac = np.where(use_b[..., None], b.jac_gaps, jac)
             b_slack, b_constrained = self.terminal_slack(b, b_overlap)
@@ -186,7 +190,7 @@ class Shield:
         violations = np.flatnonzero((masked < s.d_min).any(axis=0))
         first = int(violations[0]) + 1 if violations.size else None
         terminal_ok = bool(np.all(slack[constrained] >= -1e-6))
-        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac)
+        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac, source)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
@@ -245,7 +249,7 @@ class Shield:
             cand.certified = True
             return cand, [cand]
         # Minimal intervention: try to certify the proposed action with a correction first.
-        results = self._solve(snap, [proposed], nominal)
+        results = self._solve(snap, [proposed], nominal, [first])
         if results[0].certified:
             return results[0], results
         results += self._solve(snap, [a for a in ACTIONS if a != proposed])
@@ -260,16 +264,17 @@ class Shield:
     def _qp(self, action: int) -> MarginQP:
         if self._qps is None:
             s = self.settings
+            # α = 1 and a check every 10 iterations: half the iterations of OSQP's defaults here (qp.py).
             osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, max_iter=s.osqp_max_iter,
-                                 eps_abs=s.osqp_eps, eps_rel=s.osqp_eps)
+                                 eps_abs=s.osqp_eps, eps_rel=s.osqp_eps, alpha=1.0, check_termination=10)
             self._qps = {a: MarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
                          for a in ACTIONS}
         return self._qps[action]
 
-    def _solve(self, snap, actions: list[int], rollouts=None) -> list[CandidateResult]:
+    def _solve(self, snap, actions: list[int], rollouts=None, assessed=None) -> list[CandidateResult]:
         """SQP over the correction u for each of `actions`, batched through the model.
 
-        `rollouts`, optional: the actions' roll-outs at u = 0, already made.
+        `rollouts`, optional: the actions' roll-outs at u = 0, already made, and `assessed` their assessments.
         """
         s = self.settings
         T, k = s.horizon, len(actions)
@@ -280,7 +285,10 @@ class Shield:
         else:
             preds = list(rollouts)
             self.predictor.add_jacobians(snap, preds, actions, u_lin)
-        nominal = [self.assess(p) for p in preds]
+        if assessed is None:
+            nominal = [self.assess(p) for p in preds]
+        else:  # the same assessments, with the Jacobians just attached
+            nominal = [replace(a, jac_gaps=gap_jacobians(p, a.source)) for p, a in zip(preds, assessed)]
         a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible
         a_hi = [np.maximum(s.a_max, p.a_ego) for p in preds]
         results = []
@@ -294,19 +302,7 @@ class Shield:
             u_new = u_lin.copy()
             solved = []
             for c in live:
-                p, a = preds[c], current[c]
-                # Terminal slack (terminal_slack), the others held on their paths: the ego's final
-                # speed enters with a minus sign for a leader, a plus sign for a follower.
-                side = np.sign(p.terminal[3::2])[:, None]
-                jac_slack = a.jac_gaps[:, -1, :] - side * (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
-                # The QP sees the gaps at the end of each policy step and the acceleration at its
-                # start; the nonlinear re-check below covers every simulation step.
-                ends, starts = slice(per - 1, None, per), slice(0, None, per)
-                qp = self._qp(actions[c]).solve(
-                    gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
-                    a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[c][starts], a_hi=a_hi[c][starts],
-                    t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
-                    u_lin=u_lin[:, c])
+                qp = self._solve_qp(actions[c], preds[c], current[c], a_lo[c], a_hi[c], u_lin[:, c], fresh=it == 0)
                 r = results[c]
                 r.iterations += qp.iterations
                 r.solve_ms += qp.solve_ms
@@ -337,6 +333,45 @@ class Shield:
             if not live:
                 break
         return results
+
+    def _solve_qp(self, action, p: Prediction, a: _Assessment, a_lo, a_hi, u_lin, fresh: bool):
+        """One SQP step's QP for a candidate, linearised at `u_lin` (see MarginQP).
+
+        The terminal slack (terminal_slack) is linearised with the others held on their paths: the
+        ego's final speed v_e enters with a minus sign for a leader, a plus sign for a follower.
+        For a leader, −v_e²/(2b_e) is concave, so its tangent overstates the slack by Δv²/(2b_e)
+        for a change Δv of the final speed; braking 3 m/s, that is 0.75 m, more than the
+        back-off. Where the solution's Δv would eat a leader's back-off so, the QP is solved
+        again (warm) on the chord through the solution's Δv, which understates the slack up to it.
+        """
+        s = self.settings
+        per = self.predictor.spec.steps_per_action
+        ends, starts = slice(per - 1, None, per), slice(0, None, per)
+        b_e = -s.a_min
+        side = np.sign(p.terminal[3::2])
+        leaders = a.constrained & (side > 0)
+        dv_chord = np.zeros_like(side)  # Δv of each row's chord; 0 is the tangent
+        qp, iterations, solve_ms = None, 0, 0.0
+        for _ in range(1 + CHORD_RESOLVES):
+            slope = side * (p.terminal[0] + dv_chord / 2) / b_e
+            jac_slack = a.jac_gaps[:, -1, :] - slope[:, None] * p.jac_v_ego[None, :]
+            # The QP sees the gaps at the end of each policy step and the acceleration at its
+            # start; the nonlinear re-check covers every simulation step.
+            qp = self._qp(action).solve(
+                gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
+                a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[starts], a_hi=a_hi[starts],
+                t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
+                u_lin=u_lin, fresh=fresh and qp is None)
+            iterations, solve_ms = iterations + qp.iterations, solve_ms + qp.solve_ms
+            if qp.status != "solved" or not leaders.any():
+                break
+            dv = float(p.jac_v_ego @ (qp.u - u_lin))
+            kept = a.slack + jac_slack @ (qp.u - u_lin)  # the slack each row keeps, as the QP sees it
+            missed = dv * (dv - dv_chord) / (2 * b_e)  # the true slack is less by this much (chord: exact at dv_chord)
+            if not np.any(leaders & (kept - missed < 0)):
+                break
+            dv_chord = np.where(leaders, dv, 0.0)
+        return replace(qp, iterations=iterations, solve_ms=solve_ms)
 
     def _try_braking(self, snap, results: list[CandidateResult]) -> None:
         """Certify, where the SQP did not, the plan that brakes at a_min at the start of every step.
@@ -397,6 +432,14 @@ class Shield:
 
     def describe(self) -> dict:
         return {"kind": self.kind, **asdict(self.settings)}
+
+
+def gap_jacobians(pred: Prediction, source: np.ndarray | None) -> np.ndarray:
+    """The gap Jacobians of the roll-outs `source` names, gap by gap (`_Assessment.source`)."""
+    if source is None:
+        return pred.jac_gaps
+    jacs = np.stack([pred.jac_gaps] + [b.jac_gaps for b in pred.branches])
+    return np.take_along_axis(jacs, source[None, ..., None], axis=0)[0]
 
 
 def _as_action(action) -> int:

@@ -2,6 +2,7 @@
 
 import itertools
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import shieldopt
 from shieldopt import scenario
 from shieldopt.qp import MarginQP
 from shieldopt.recheck import recheck
+from shieldopt import shield as shield_module
 from shieldopt.shield import Shield
 from shieldopt.wrapper import ShieldWrapper
 
@@ -50,12 +52,16 @@ def test_a_predicted_collision_triggers_substitution_with_a_larger_margin(empty_
         assert decision.correction < 0 or decision.action != FASTER  # brakes, or takes another action
 
 
-def test_fallback_brakes_when_the_solver_fails(empty_env):
+def test_fallback_brakes_when_the_solver_fails(empty_env, monkeypatch):
     slow_leader_state(empty_env)
     # Boxed in: vehicles beside the ego on the upper lane, a stopped car right ahead.
     for s in (40.0, 50.0, 60.0):
         place(empty_env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
     empty_env.unwrapped.road.vehicles[1].speed = 0.0
+    # OSQP fails every solve: one iteration, and the status a failure (one iteration does solve
+    # a program whose warm-start guess is already optimal).
+    solve = MarginQP.solve
+    monkeypatch.setattr(MarginQP, "solve", lambda self, **kw: replace(solve(self, **kw), status="maximum iterations reached"))
     shield = Shield("optimisation", osqp_max_iter=1)
     decision = shield.certify_action(empty_env, FASTER)
     cert = decision.certificate
@@ -84,6 +90,28 @@ def test_a_stopped_ego_is_certified_holding_still(empty_env):
     for _ in range(5):
         shield_env.step(IDLE)
     assert ego.speed == 0.0 and not ego.crashed
+
+
+@pytest.mark.parametrize("leader_speed", [8.0, 12.0])
+def test_one_sqp_iteration_certifies_braking_for_a_slow_leader(empty_env, monkeypatch, leader_speed):
+    # 50 m behind a slow leader at 25 m/s: the gaps hold over the horizon, the terminal safe stop
+    # does not, and braking to keep it is a few m/s. On the tangent of -v_e²/2b_e alone the
+    # solution misses the terminal condition by more than the back-off; on the chord it holds.
+    move_ego(empty_env, ("a", "b", 1), 50.0, 25.0)
+    place(empty_env, ("a", "b", 1), 100.0, leader_speed, enable_lane_change=False, target_speed=leader_speed)
+    results = {}
+    for resolves in (0, shield_module.CHORD_RESOLVES):
+        monkeypatch.setattr(shield_module, "CHORD_RESOLVES", resolves)
+        shield = Shield("optimisation", sqp_iterations=1)
+        shield.predictor.bind(empty_env)
+        results[resolves] = shield._solve(shield.predictor.snapshot(empty_env), [IDLE])[0]
+    tangent, chord = results[0], results[shield_module.CHORD_RESOLVES]
+    assert not tangent.terminal_ok and not tangent.certified
+    assert chord.certified and chord.terminal_ok and chord.correction[0] < 0
+    decision = shield.certify_action(empty_env, IDLE)  # the proposed action kept, braked, and the simulator agrees
+    cert = decision.certificate
+    assert decision.action == IDLE and decision.correction < 0 and cert.certified
+    assert not recheck(empty_env, cert.to_dict(), shield.settings.lateral_margin).violated
 
 
 def test_nan_in_the_state_gives_the_fallback_not_a_crash(empty_env):
