@@ -9,7 +9,8 @@ results/shield/safety.md), where most proposals need the QP. Every
 (shield, horizon) decides on the same copies, in rotating order, each proposing
 the random action the episode took. Per set and configuration: the latency of
 a decision as the wrapper makes it (the proposed action first, more work only
-when needed) and the latency when all 5 candidates go through the QP; and, at
+when needed), also split by how far it had to go (`decision_path`), and the
+latency when all 5 candidates go through the QP; and, at
 T_n = 7, the cost of a shielded env step against an unshielded one on the same
 episodes.
 """
@@ -49,17 +50,29 @@ def sample_states(n: int, seed: int, shielded: bool = False) -> list[tuple]:
     return states
 
 
+def decision_path(cert) -> str:
+    """How far a decision had to go: the proposed action's nominal roll-out certified, the proposed
+    action certified with a correction, another action certified, or no candidate certified."""
+    if not cert.certified:
+        return "uncertified"
+    if len(cert.candidates) > 1:
+        return "other_action"
+    return "nominal" if cert.candidates[0].status in ("nominal", "heuristic") else "proposed_corrected"
+
+
 def bench_decisions(states, configs) -> dict:
     shields = {c: Shield(c[0], c[1]) for c in configs}
     decide = {c: [] for c in configs}
+    paths = {c: [] for c in configs}
     full = {c: [] for c in configs if c[0] == "optimisation"}
     for i, (env, action) in enumerate(states):
         order = configs[i % len(configs):] + configs[:i % len(configs)]
         for c in order:
             shield = shields[c]
             t0 = time.perf_counter()
-            shield.certify_action(env, action)
+            decision = shield.certify_action(env, action)
             decide[c].append((time.perf_counter() - t0) * 1e3)
+            paths[c].append(decision_path(decision.certificate))
             if c in full:
                 snap = shield.predictor.snapshot(env)
                 t0 = time.perf_counter()
@@ -69,6 +82,12 @@ def bench_decisions(states, configs) -> dict:
     for c in configs:
         key = f"{c[0]}_T{c[1]}"
         out[key] = {"decision_ms_p50": float(np.median(decide[c])), "decision_ms_p99": float(np.percentile(decide[c], 99))}
+        by_path = {}
+        for path in ("nominal", "proposed_corrected", "other_action", "uncertified"):
+            ms = [t for t, q in zip(decide[c], paths[c]) if q == path]
+            if ms:
+                by_path[path] = {"decisions": len(ms), "ms_p50": float(np.median(ms)), "ms_max": float(np.max(ms))}
+        out[key]["by_path"] = by_path
         if c in full:
             out[key]["all_candidates_qp_ms_p50"] = float(np.median(full[c]))
             out[key]["all_candidates_qp_ms_p99"] = float(np.percentile(full[c], 99))
@@ -131,6 +150,8 @@ def main(argv=None) -> int:
                 extra = (f", all 5 candidates through the QP {r['all_candidates_qp_ms_p50']:.2f}/"
                          f"{r['all_candidates_qp_ms_p99']:.2f} ms" if "all_candidates_qp_ms_p50" in r else "")
                 print(f"{key:>16}: decision p50 {r['decision_ms_p50']:.2f} ms, p99 {r['decision_ms_p99']:.2f} ms{extra}")
+                print(" " * 18 + "; ".join(f"{path} {b['decisions']}: p50 {b['ms_p50']:.2f}, max {b['ms_max']:.2f} ms"
+                                          for path, b in r["by_path"].items()))
         for kind, r in result["step_cost_T7"].items():
             print(f"{kind:>16}: shielded/unshielded step at T_n=7: {r['ratio_p50']:.2f}x (p50), {r['ratio_mean']:.2f}x (mean)")
     return 0

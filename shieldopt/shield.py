@@ -10,8 +10,8 @@
   its nominal roll-out is certified. Otherwise each candidate action gets a
   small QP over an acceleration correction u that maximises its minimum gap,
   under acceleration bounds and a terminal safe-stop constraint, linearised
-  from the CasADi model and re-checked on the nonlinear model (SQP iterations,
-  `sqp_iterations`; the terminal condition re-solved on a chord, `_solve_qp`). The proposed action is kept if certified; else the certified
+  from the CasADi model and re-checked on the nonlinear model (a few SQP
+  iterations). The proposed action is kept if certified; else the certified
   action with the largest margin; else the fallback: the candidate whose
   predicted collision comes latest (then the largest gap), braking at a_min,
   uncertified. The shield never raises on a bad state.
@@ -32,7 +32,6 @@ from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
 KINDS = ("heuristic", "optimisation")
-CHORD_RESOLVES = 2  # at most this many re-solves on a chord of the terminal condition (Shield._solve_qp)
 ACTIONS = tuple(scenario.ACTIONS)
 
 
@@ -50,7 +49,7 @@ class ShieldSettings:
     a_max: float = 3.0  # highest total ego acceleration a correction may ask for [m/s²]
     leader_braking: float = 6.0  # braking a leader is assumed capable of, b_j [m/s²]
     follower_braking: float = 6.0  # braking a follower the ego moves in front of is assumed capable of [m/s²]
-    sqp_iterations: int = 1  # SQP iterations per candidate, each re-linearised at the last solution
+    sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
     backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
     tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
     osqp_max_iter: int = 1000
@@ -278,7 +277,6 @@ class Shield:
         """
         s = self.settings
         T, k = s.horizon, len(actions)
-        per = self.predictor.spec.steps_per_action
         u_lin = np.zeros((T, k))
         if rollouts is None:
             preds = self.predictor.predict(snap, actions, u_lin, jacobians=True)
@@ -335,43 +333,21 @@ class Shield:
         return results
 
     def _solve_qp(self, action, p: Prediction, a: _Assessment, a_lo, a_hi, u_lin, fresh: bool):
-        """One SQP step's QP for a candidate, linearised at `u_lin` (see MarginQP).
-
-        The terminal slack (terminal_slack) is linearised with the others held on their paths: the
-        ego's final speed v_e enters with a minus sign for a leader, a plus sign for a follower.
-        For a leader, −v_e²/(2b_e) is concave, so its tangent overstates the slack by Δv²/(2b_e)
-        for a change Δv of the final speed; braking 3 m/s, that is 0.75 m, more than the
-        back-off. Where the solution's Δv would eat a leader's back-off so, the QP is solved
-        again (warm) on the chord through the solution's Δv, which understates the slack up to it.
-        """
+        """One SQP iteration's QP for a candidate, linearised at `u_lin` (see MarginQP)."""
         s = self.settings
         per = self.predictor.spec.steps_per_action
+        # Terminal slack (terminal_slack), the others held on their paths: the ego's final
+        # speed enters with a minus sign for a leader, a plus sign for a follower.
+        side = np.sign(p.terminal[3::2])[:, None]
+        jac_slack = a.jac_gaps[:, -1, :] - side * (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
+        # The QP sees the gaps at the end of each policy step and the acceleration at its
+        # start; the nonlinear re-check covers every simulation step.
         ends, starts = slice(per - 1, None, per), slice(0, None, per)
-        b_e = -s.a_min
-        side = np.sign(p.terminal[3::2])
-        leaders = a.constrained & (side > 0)
-        dv_chord = np.zeros_like(side)  # Δv of each row's chord; 0 is the tangent
-        qp, iterations, solve_ms = None, 0, 0.0
-        for _ in range(1 + CHORD_RESOLVES):
-            slope = side * (p.terminal[0] + dv_chord / 2) / b_e
-            jac_slack = a.jac_gaps[:, -1, :] - slope[:, None] * p.jac_v_ego[None, :]
-            # The QP sees the gaps at the end of each policy step and the acceleration at its
-            # start; the nonlinear re-check covers every simulation step.
-            qp = self._qp(action).solve(
-                gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
-                a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[starts], a_hi=a_hi[starts],
-                t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
-                u_lin=u_lin, fresh=fresh and qp is None)
-            iterations, solve_ms = iterations + qp.iterations, solve_ms + qp.solve_ms
-            if qp.status != "solved" or not leaders.any():
-                break
-            dv = float(p.jac_v_ego @ (qp.u - u_lin))
-            kept = a.slack + jac_slack @ (qp.u - u_lin)  # the slack each row keeps, as the QP sees it
-            missed = dv * (dv - dv_chord) / (2 * b_e)  # the true slack is less by this much (chord: exact at dv_chord)
-            if not np.any(leaders & (kept - missed < 0)):
-                break
-            dv_chord = np.where(leaders, dv, 0.0)
-        return replace(qp, iterations=iterations, solve_ms=solve_ms)
+        return self._qp(action).solve(
+            gaps=a.gaps[:, ends], jac_gaps=a.jac_gaps[:, ends], active=a.overlap[:, ends],
+            a_lin=p.a_ego[starts], jac_a=p.jac_a[starts], a_lo=a_lo[starts], a_hi=a_hi[starts],
+            t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
+            u_lin=u_lin, fresh=fresh)
 
     def _try_braking(self, snap, results: list[CandidateResult]) -> None:
         """Certify, where the SQP did not, the plan that brakes at a_min at the start of every step.

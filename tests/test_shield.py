@@ -11,7 +11,6 @@ import shieldopt
 from shieldopt import scenario
 from shieldopt.qp import MarginQP
 from shieldopt.recheck import recheck
-from shieldopt import shield as shield_module
 from shieldopt.shield import Shield
 from shieldopt.wrapper import ShieldWrapper
 
@@ -90,28 +89,6 @@ def test_a_stopped_ego_is_certified_holding_still(empty_env):
     for _ in range(5):
         shield_env.step(IDLE)
     assert ego.speed == 0.0 and not ego.crashed
-
-
-@pytest.mark.parametrize("leader_speed", [8.0, 12.0])
-def test_one_sqp_iteration_certifies_braking_for_a_slow_leader(empty_env, monkeypatch, leader_speed):
-    # 50 m behind a slow leader at 25 m/s: the gaps hold over the horizon, the terminal safe stop
-    # does not, and braking to keep it is a few m/s. On the tangent of -v_e²/2b_e alone the
-    # solution misses the terminal condition by more than the back-off; on the chord it holds.
-    move_ego(empty_env, ("a", "b", 1), 50.0, 25.0)
-    place(empty_env, ("a", "b", 1), 100.0, leader_speed, enable_lane_change=False, target_speed=leader_speed)
-    results = {}
-    for resolves in (0, shield_module.CHORD_RESOLVES):
-        monkeypatch.setattr(shield_module, "CHORD_RESOLVES", resolves)
-        shield = Shield("optimisation", sqp_iterations=1)
-        shield.predictor.bind(empty_env)
-        results[resolves] = shield._solve(shield.predictor.snapshot(empty_env), [IDLE])[0]
-    tangent, chord = results[0], results[shield_module.CHORD_RESOLVES]
-    assert not tangent.terminal_ok and not tangent.certified
-    assert chord.certified and chord.terminal_ok and chord.correction[0] < 0
-    decision = shield.certify_action(empty_env, IDLE)  # the proposed action kept, braked, and the simulator agrees
-    cert = decision.certificate
-    assert decision.action == IDLE and decision.correction < 0 and cert.certified
-    assert not recheck(empty_env, cert.to_dict(), shield.settings.lateral_margin).violated
 
 
 def test_nan_in_the_state_gives_the_fallback_not_a_crash(empty_env):
