@@ -419,10 +419,14 @@ class Predictor:
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
         near_lanes = _lanes_beside(lanes)
-        x_e, y_e = ego.position
-        near = [v for v in base.road.vehicles if v is not ego
-                and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
-                and scenario.lane_number(v.lane_index) in near_lanes]
+        x_e, y_e = ego.position.tolist()
+        reach = base.PERCEPTION_DISTANCE
+        near = []
+        for v in base.road.vehicles:
+            if v is not ego:
+                x, y = v.position.tolist()
+                if math.sqrt((x - x_e) ** 2 + (y - y_e) ** 2) < reach and scenario.lane_number(v.lane_index) in near_lanes:
+                    near.append(v)
         lane = ego.lane  # ordered as by ego.lane_distance_to
         s_e = lane.local_coordinates(ego.position)[0]
         near.sort(key=lambda v: abs(lane.local_coordinates(v.position)[0] - s_e))
