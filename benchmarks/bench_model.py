@@ -4,7 +4,8 @@
 
 On hard-mode states from random actions (as bench_shield.py samples them):
 the median time of one roll-out call with 1 and 10 columns, for the compiled
-model and for the same model in CasADi's virtual machine, side by side; the
+model, for the same model in CasADi's virtual machine, and for the compiled
+roll-out without the second-lane-change logic, side by side; the
 median snapshot time (with the cut-in branches the proposed action needs) and
 how many branch roll-outs that action carries; and, over the optimisation
 shield's decisions (T_n = 7), OSQP's iterations and solve time per QP.
@@ -53,8 +54,11 @@ def main(argv=None) -> int:
     vm = build_rollout(spec, build_step(spec, geometry), build_final(spec, geometry))
     rollout = {}
     for k in (1, 10):
+        one_change = predictor.fns.rollout_one_change
         calls = {"compiled": BufferedFunction(predictor.fns.rollout if k == 1 else predictor.fns.rollout.map(k)),
-                 "vm": BufferedFunction(vm if k == 1 else vm.map(k))}
+                 "vm": BufferedFunction(vm if k == 1 else vm.map(k)),
+                 # What columns without a second lane change run on (most of them): the same results.
+                 "compiled_one_change": BufferedFunction(one_change if k == 1 else one_change.map(k))}
         per_state = {name: [] for name in calls}
         for env, _ in states[:20]:
             snap = predictor.snapshot(env)
@@ -87,7 +91,8 @@ def main(argv=None) -> int:
         atomic_write_json(args.out, result)
     print(json.dumps(result, indent=2) if args.json else
           f"roll-out 1 column: compiled {rollout['columns_1']['compiled_ms']:.3f} ms, "
-          f"VM {rollout['columns_1']['vm_ms']:.3f} ms; snapshot {snapshot_ms:.2f} ms; "
+          f"VM {rollout['columns_1']['vm_ms']:.3f} ms, without second changes "
+          f"{rollout['columns_1']['compiled_one_change_ms']:.3f} ms; snapshot {snapshot_ms:.2f} ms; "
           f"OSQP p50 {result['osqp']['iterations_p50']} iterations per candidate")
     return 0
 

@@ -27,6 +27,9 @@ def test_bench_shield_prints_json():
     for latency in result["latency"].values():
         assert set(latency) == {f"{k}_T{h}" for k in ("heuristic", "optimisation") for h in (3, 7, 9)}
         assert all(r["decision_ms_p50"] > 0 for r in latency.values())
+        for r in latency.values():  # every decision falls in exactly one path
+            assert sum(b["decisions"] for b in r["by_path"].values()) == 4
+            assert set(r["by_path"]) <= {"nominal", "proposed_corrected", "other_action", "uncertified"}
     assert result["step_cost_T7"]["optimisation"]["ratio_p50"] > 0
 
 
@@ -36,6 +39,7 @@ def test_bench_model_prints_json():
     result = json.loads(out.stdout)
     for k in ("columns_1", "columns_10"):
         assert result["rollout"][k]["compiled_ms"] > 0 and result["rollout"][k]["vm_ms"] > 0
+        assert result["rollout"][k]["compiled_one_change_ms"] > 0
     assert result["snapshot_ms_p50"] > 0
 
 

@@ -11,7 +11,8 @@ from shieldopt import scenario
 from shieldopt.fidelity import collect, table
 from shieldopt.compiled import compile_functions
 from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
-                             VEHICLE_LENGTH, build_rollout, build_sensitivity, build_step, slot_size)
+                             VEHICLE_LENGTH, build_rollout, build_sensitivity, build_step, mapped,
+                             second_change_columns, slot_size, split_rollouts)
 from shieldopt.predictor import Predictor, StateError
 from shieldopt.recheck import simulate_plan
 from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_ins, predicted_target_lane
@@ -434,3 +435,30 @@ def test_a_second_change_branch_brakes_for_the_lane_its_first_change_leaves(empt
     without = branch.copy()
     without[base + NEIGHBOUR_PARAMS.index("first_route")] = LOWER  # as before: no braking for the merge lane
     assert worst_error(without) > 0.5
+
+
+def test_the_one_change_roll_out_matches_the_full_one_where_no_car_changes_twice():
+    # Columns whose neighbours change lanes at most once run on the cheaper roll-out
+    # (Predictor._rollouts); on those it must give the full roll-out's results, bit for bit.
+    env = shieldopt.make_env("hard", seed=5)
+    env.reset(seed=5)
+    rng = np.random.default_rng(5)
+    predictor = Predictor(7, 5)
+    predictor.bind(env)
+    n, m = predictor.n_neighbours, predictor.spec.n_steps
+    compared = 0
+    for _ in range(25):
+        snap = predictor.snapshot(env)
+        columns = [snap.candidate_params(a) for a in scenario.ACTIONS]
+        columns += [b for a in scenario.ACTIONS for b in snap.branches(a)]
+        p = np.array(columns).T
+        k = p.shape[1]
+        z, u = np.repeat(snap.z0[:, None], k, axis=1), rng.normal(0.0, 2.0, size=(7, k))
+        full = split_rollouts(mapped(predictor.fns, "rollout", k)(z, p, u), k, n + 1, m)
+        cheap = split_rollouts(mapped(predictor.fns, "rollout_one_change", k)(z, p, u), k, n + 1, m)
+        for c in np.flatnonzero(~second_change_columns(p, n)):
+            for field in ("traj", "gaps", "dy", "a_ego", "terminal", "dy_target"):
+                assert np.array_equal(getattr(full[c], field), getattr(cheap[c], field))
+            compared += 1
+        env.step(int(rng.integers(5)))
+    assert compared > 100
