@@ -516,6 +516,20 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
     return Functions(rollout, rollout_one_change, sensitivity, {})
 
 
+def heading_to_ego_route(p: np.ndarray, n: int, n_steps: int) -> np.ndarray:
+    """(N+1, K): which neighbours change lanes onto the ego's target route within the horizon, per column of p.
+
+    The last row, the obstacle's, is False.
+    """
+    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    bases = n_ego + np.arange(n) * (n_nb + 2 * n_slot)
+    q = {name: p[bases + NEIGHBOUR_PARAMS.index(name)] for name in
+         ("origin_route", "target_route", "switch_step", "present")}
+    heading = ((q["target_route"] == p[1]) & (q["origin_route"] != q["target_route"])
+               & (q["switch_step"] < n_steps) & (q["present"] > 0.5))
+    return np.vstack([heading, np.zeros((1, p.shape[1]), dtype=bool)])
+
+
 def second_change_columns(p: np.ndarray, n: int) -> np.ndarray:
     """Which columns of p (n_p, K) make some neighbour change lanes twice (first_route != origin_route)."""
     n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
@@ -569,6 +583,7 @@ class Prediction:
     a_ego: np.ndarray  # (M,) ego accelerations [m/s²]
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
+    heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (heading_to_ego_route)
     jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
     jac_a: np.ndarray | None = None  # (M, T_n)
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u

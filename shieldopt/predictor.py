@@ -16,8 +16,8 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
-                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, mapped, param_size,
-                             second_change_columns, slot_size, split_rollouts)
+                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, heading_to_ego_route,
+                             mapped, param_size, second_change_columns, slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
@@ -454,6 +454,9 @@ class Predictor:
         if owner:
             u = np.hstack([u, u[:, owner]])
         preds = self._rollouts(snap.z0, p, u)
+        heading = heading_to_ego_route(p, self.n_neighbours, m)
+        for c, pred in enumerate(preds):
+            pred.heading_to_ego_route = heading[:, c]
         for c, branch in zip(owner, preds[k:]):
             preds[c].branches.append(branch)
         if jacobians:

@@ -194,7 +194,8 @@ class Shield:
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
 
-        Objects near the ego at the end (still overlapping it laterally, or on its target lane):
+        Objects near the ego at the end (still overlapping it laterally, on its target lane, or
+        changing lanes onto it: a car that starts its change late in the horizon is not there yet):
         * a leader (ahead) must leave the ego room to stop behind it:
           gap_T − (v_e²/2b_e − v_j²/2b_j);
         * a follower that the ego has moved in front of (behind, and not overlapping at the
@@ -207,6 +208,8 @@ class Shield:
         dx = pred.terminal[3::2]
         width = VEHICLE_WIDTH + s.lateral_margin
         near = overlap[:, -1] | (np.abs(pred.dy_target) < width)
+        if pred.heading_to_ego_route is not None:
+            near = near | pred.heading_to_ego_route
         leaders = (dx > 0) & near
         followers = (dx < 0) & near & ~overlap[:, 0]
         b_e = -s.a_min

@@ -9,6 +9,7 @@ import pytest
 
 import shieldopt
 from shieldopt import scenario
+from shieldopt.model import Prediction
 from shieldopt.qp import MarginQP
 from shieldopt.recheck import recheck
 from shieldopt.shield import Shield
@@ -238,3 +239,34 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
     j = snap.neighbours.index(follower)
     assert assessment.constrained[j] and assessment.margin > 0  # no predicted contact either way
     assert assessment.terminal_ok == terminal_ok
+
+
+@pytest.mark.parametrize("heading_in", [False, True])
+def test_a_car_starting_a_change_onto_the_ego_lane_late_is_held_to_the_terminal_condition(heading_in):
+    # A fast car 6 m behind, in the next lane at the end of the horizon (4 m from the ego's
+    # target route), whose lane change onto it starts late in the horizon: it is not near by its
+    # position yet, but the next decision's horizon sees it cut in behind the slow ego.
+    # (Medium env seed 1200049, decision 33: certified, and at the next decision nothing was.)
+    m = 35
+    pred = Prediction(traj=np.zeros((2, 4, m + 1)), gaps=np.full((2, m), 5.0), dy=np.full((2, m), 2.0),
+                      a_ego=np.zeros(m), terminal=np.array([15.0, 0.0, 24.0, -6.0, 0.0, 80.0]),
+                      dy_target=np.array([-3.75, 50.0]), heading_to_ego_route=np.array([heading_in, False]))
+    shield = Shield("optimisation")
+    overlap = pred.dy < shield.settings.lateral_margin
+    slack, constrained = shield.terminal_slack(pred, overlap)
+    assert constrained[0] == heading_in and not constrained[1]
+    # It must have room to stop behind the ego braking hard: 5 - (24²/12 - 15²/12) < 0.
+    assert slack[0] == pytest.approx(5.0 - (24.0 ** 2 - 15.0 ** 2) / 12.0)
+
+
+def test_heading_to_ego_route_flags_changes_onto_the_target_route_within_the_horizon(empty_env):
+    move_ego(empty_env, ("a", "b", 1), 50.0, 20.0)
+    onto = place(empty_env, ("a", "b", 0), 30.0, 25.0, enable_lane_change=False)
+    onto.target_lane_index = ("a", "b", 1)  # changing onto the ego's lane from the start
+    place(empty_env, ("a", "b", 0), 90.0, 25.0, enable_lane_change=False)  # staying on its lane
+    shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)
+    snap = shield.predictor.snapshot(empty_env)
+    (pred,) = shield.predictor.predict(snap, [IDLE])
+    flags = {v: bool(pred.heading_to_ego_route[j]) for j, v in enumerate(snap.neighbours) if v is not None}
+    assert flags[onto] and sum(flags.values()) == 1 and not pred.heading_to_ego_route[-1]
