@@ -182,6 +182,7 @@ class Predictor:
             steps = c["simulation_frequency"] // c["policy_frequency"]
             self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"])
             self.fns = functions(self.spec, self.geometry)
+            self._envelope_times = np.arange(1, self.spec.n_steps + 1) * self.spec.dt  # unmodelled_envelope's t
             self._env_key = key
 
     def snapshot(self, env) -> Snapshot:
@@ -351,15 +352,17 @@ class Predictor:
                   and scenario.lane_number(v.lane_index) in near_lanes]
         if not others:
             return None
-        t = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
-        x0, v0, a_up, a_down = np.array([
-            (v.position[0], max(v.speed, 0.0), getattr(v, "COMFORT_ACC_MAX", 3.0),
-             max(getattr(v, "ACC_MAX", 6.0), v.speed if v.crashed else 0.0)) for v in others]).T[:, :, None]
-        t_stop = v0 / a_down
-        lo = x0 + np.where(t < t_stop, v0 * t - 0.5 * a_down * t ** 2, v0 ** 2 / (2 * a_down))
+        t = self._envelope_times
+        rows = []
+        for v in others:
+            speed = float(v.speed)
+            rows.append((float(v.position[0]), max(speed, 0.0), getattr(v, "COMFORT_ACC_MAX", 3.0),
+                         max(getattr(v, "ACC_MAX", 6.0), speed if v.crashed else 0.0),
+                         math.hypot(v.LENGTH, v.WIDTH) / 2))  # the widest x-extent at any heading
+        x0, v0, a_up, a_down, half = np.array(rows).T
+        x0, v0, a_up, a_down = x0[:, None], v0[:, None], a_up[:, None], a_down[:, None]
+        lo = x0 + np.where(t < v0 / a_down, v0 * t - 0.5 * a_down * t ** 2, v0 ** 2 / (2 * a_down))
         hi = x0 + v0 * t + 0.5 * a_up * t ** 2
-        # The widest x-extent a box of this size has at any heading.
-        half = np.array([np.hypot(v.LENGTH, v.WIDTH) / 2 for v in others])
         return lo, hi, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None) -> None:
