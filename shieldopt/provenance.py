@@ -8,18 +8,29 @@ import shlex
 import subprocess
 import sys
 from datetime import datetime, timezone
+from pathlib import Path
+
+
+def _git(args: list[str], cwd) -> str:
+    return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=cwd).stdout.strip()
 
 
 def git_revision() -> str:
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             check=True).stdout.strip()
-        # Result files being rewritten do not make the code dirty.
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"],
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return rev + ("-dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """The revision of the checkout the running shieldopt was imported from (else the working directory's).
+
+    Not simply the working directory's: a run from one checkout with PYTHONPATH at another
+    must record the code that ran.
+    """
+    for where in (Path(__file__).resolve().parent, None):
+        try:
+            root = _git(["rev-parse", "--show-toplevel"], where)
+            rev = _git(["rev-parse", "--short", "HEAD"], root)
+            # Result files being rewritten do not make the code dirty.
+            dirty = _git(["status", "--porcelain", "--untracked-files=no", "--", ".", ":!results"], root)
+            return rev + ("-dirty" if dirty else "")
+        except (OSError, subprocess.CalledProcessError):
+            continue
+    return "unknown"
 
 
 def provenance(argv: list[str] | None = None) -> dict:
