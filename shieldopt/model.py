@@ -516,27 +516,26 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
     return Functions(rollout, rollout_one_change, sensitivity, {})
 
 
+def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:
+    """(N, K): the NEIGHBOUR_PARAMS entry `name` of every neighbour, from p (n_p, K)."""
+    bases = len(EGO_PARAMS) + np.arange(n) * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
+    return p[bases + NEIGHBOUR_PARAMS.index(name)]
+
+
 def heading_to_ego_route(p: np.ndarray, n: int, n_steps: int) -> np.ndarray:
     """(N+1, K): which neighbours change lanes onto the ego's target route within the horizon, per column of p.
 
     The last row, the obstacle's, is False.
     """
-    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
-    bases = n_ego + np.arange(n) * (n_nb + 2 * n_slot)
-    q = {name: p[bases + NEIGHBOUR_PARAMS.index(name)] for name in
-         ("origin_route", "target_route", "switch_step", "present")}
-    heading = ((q["target_route"] == p[1]) & (q["origin_route"] != q["target_route"])
-               & (q["switch_step"] < n_steps) & (q["present"] > 0.5))
+    target, origin = neighbour_rows(p, n, "target_route"), neighbour_rows(p, n, "origin_route")
+    heading = ((target == p[1]) & (origin != target) & (neighbour_rows(p, n, "switch_step") < n_steps)
+               & (neighbour_rows(p, n, "present") > 0.5))
     return np.vstack([heading, np.zeros((1, p.shape[1]), dtype=bool)])
 
 
 def second_change_columns(p: np.ndarray, n: int) -> np.ndarray:
     """Which columns of p (n_p, K) make some neighbour change lanes twice (first_route != origin_route)."""
-    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
-    bases = n_ego + np.arange(n) * (n_nb + 2 * n_slot)
-    first = p[bases + NEIGHBOUR_PARAMS.index("first_route")]
-    origin = p[bases + NEIGHBOUR_PARAMS.index("origin_route")]
-    return np.any(first != origin, axis=0)
+    return np.any(neighbour_rows(p, n, "first_route") != neighbour_rows(p, n, "origin_route"), axis=0)
 
 
 class BufferedFunction:
