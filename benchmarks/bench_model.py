@@ -53,8 +53,8 @@ def main(argv=None) -> int:
     spec, geometry = predictor.spec, predictor.geometry
     vm = build_rollout(spec, build_step(spec, geometry), build_final(spec, geometry))
     rollout = {}
+    one_change = predictor.fns.rollout_one_change
     for k in (1, 10):
-        one_change = predictor.fns.rollout_one_change
         calls = {"compiled": BufferedFunction(predictor.fns.rollout if k == 1 else predictor.fns.rollout.map(k)),
                  "vm": BufferedFunction(vm if k == 1 else vm.map(k)),
                  # What columns without a second lane change run on (most of them): the same results.

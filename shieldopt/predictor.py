@@ -182,7 +182,6 @@ class Predictor:
             steps = c["simulation_frequency"] // c["policy_frequency"]
             self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"])
             self.fns = functions(self.spec, self.geometry)
-            self._envelope_times = np.arange(1, self.spec.n_steps + 1) * self.spec.dt  # unmodelled_envelope's t
             self._env_key = key
 
     def snapshot(self, env) -> Snapshot:
@@ -352,7 +351,7 @@ class Predictor:
                   and scenario.lane_number(v.lane_index) in near_lanes]
         if not others:
             return None
-        t = self._envelope_times
+        t = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
         rows = []
         for v in others:
             speed = float(v.speed)
@@ -422,14 +421,10 @@ class Predictor:
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
         near_lanes = _lanes_beside(lanes)
-        x_e, y_e = ego.position.tolist()
-        reach = base.PERCEPTION_DISTANCE
-        near = []
-        for v in base.road.vehicles:
-            if v is not ego:
-                x, y = v.position.tolist()
-                if math.sqrt((x - x_e) ** 2 + (y - y_e) ** 2) < reach and scenario.lane_number(v.lane_index) in near_lanes:
-                    near.append(v)
+        x_e, y_e = ego.position
+        near = [v for v in base.road.vehicles if v is not ego
+                and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
+                and scenario.lane_number(v.lane_index) in near_lanes]
         lane = ego.lane  # ordered as by ego.lane_distance_to
         s_e = lane.local_coordinates(ego.position)[0]
         near.sort(key=lambda v: abs(lane.local_coordinates(v.position)[0] - s_e))

@@ -152,11 +152,7 @@ class RoadArrays:
 
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
-        key = ("search", i, route, exclude)  # kept, inline: the predictor's most frequent call
-        found = self._cache.get(key)
-        if found is None:
-            found = self._cache[key] = self._search(i, route, exclude)
-        return found
+        return self.kept(("search", i, route, exclude), lambda: self._search(i, route, exclude))
 
     def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
         # A plain loop: on a road's 10-30 objects it is several times faster than numpy's masks.
@@ -182,23 +178,17 @@ class RoadArrays:
         at the start) from being missed.
         """
         front, _ = self.neighbours(i, route, exclude)
-        merging = self.merging_onto(route)
-        if merging:
-            xs = self._x
-            for k in merging:
-                if k != i and k not in exclude and xs[k] >= xs[i] and (front is None or xs[k] < xs[front]):
-                    front = k
+        for k in self.merging_onto(route):
+            if (k != i and k not in exclude and self._x[k] >= self._x[i]
+                    and (front is None or self._x[k] < self._x[front])):
+                front = k
         return front
 
     def merging_onto(self, route: int) -> list[int]:
         """Indices of the vehicles changing lanes onto `route` from another route."""
-        key = ("merging", route)
-        found = self._cache.get(key)
-        if found is None:
-            found = self._cache[key] = [
-                k for k, o in enumerate(self.objects) if is_kind(o, ControlledVehicle) and changing_lanes(o)
-                and Geometry.route_of(o.target_lane_index) == route and Geometry.route_of(o.lane_index) != route]
-        return found
+        return self.kept(("merging", route), lambda: [
+            k for k, o in enumerate(self.objects) if is_kind(o, ControlledVehicle) and changing_lanes(o)
+            and Geometry.route_of(o.target_lane_index) == route and Geometry.route_of(o.lane_index) != route])
 
     def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
         """i's follower on `route` and its IDM acceleration behind i, with everyone at constant speed for t s.
