@@ -583,6 +583,8 @@ class Prediction:
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
     heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (heading_to_ego_route)
+    blind_to_ego: np.ndarray | None = None  # (N+1,) moving neighbours whose IDM misses the ego at the end (Predictor.blind_to_ego)
+    stop_clearance: np.ndarray | None = None  # (N+1,) [m] from the ego stopped after the horizon (Predictor.stop_clearance)
     jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
     jac_a: np.ndarray | None = None  # (M, T_n)
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u

@@ -165,6 +165,7 @@ class Shield:
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
         slack, constrained = self.terminal_slack(pred, overlap)
+        stops_unseen = self.stops_unseen(pred).any()
         source = None
         for i, b in enumerate(pred.branches, start=1):
             b_overlap = b.dy < s.lateral_margin
@@ -178,6 +179,7 @@ class Shield:
                              np.where(b_constrained, b_slack, slack))
             constrained = constrained | b_constrained
             overlap = overlap | b_overlap
+            stops_unseen = stops_unseen or self.stops_unseen(b).any()
         masked = np.where(overlap, gaps, np.inf)
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
         envelope = pred.unmodelled_gap if pred.unmodelled_gap is not None else np.full(gaps.shape[1], np.inf)
@@ -188,7 +190,7 @@ class Shield:
         binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
         violations = np.flatnonzero((masked < s.d_min).any(axis=0))
         first = int(violations[0]) + 1 if violations.size else None
-        terminal_ok = bool(np.all(slack[constrained] >= -1e-6))
+        terminal_ok = bool(np.all(slack[constrained] >= -1e-6)) and not stops_unseen
         return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac, source)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
@@ -217,6 +219,21 @@ class Shield:
         slack = np.where(dx > 0, gap_t - (v_e ** 2 / (2 * b_e) - v_j ** 2 / (2 * s.leader_braking)),
                          gap_t - (v_j ** 2 / (2 * s.follower_braking) - v_e ** 2 / (2 * b_e)))
         return slack, leaders | followers
+
+    def stops_unseen(self, pred: Prediction) -> np.ndarray:
+        """(N+1,): the followers in whose way the ego would stop, unseen, braking after the horizon.
+
+        A follower whose IDM does not see the ego (`Prediction.blind_to_ego`) will not brake
+        for it, so no stopping distance makes such a stop safe: the terminal condition fails
+        while the stopped ego is within the lateral margin of that follower's lane
+        (`Prediction.stop_clearance`). Typically a slow lane change, turned hard, stopped short
+        of a queue with a corner in the lane it left (hard env seed 100055). Not a row of the
+        QP: no acceleration correction turns the ego, but other actions can.
+        """
+        if pred.blind_to_ego is None:
+            return np.zeros(pred.gaps.shape[0], dtype=bool)
+        dx = pred.terminal[3::2]
+        return pred.blind_to_ego & (dx < 0) & (pred.stop_clearance < self.settings.lateral_margin)
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,
