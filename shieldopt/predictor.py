@@ -15,10 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LANE_MARGIN, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER,
-                             VEHICLE_LENGTH, VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities,
-                             functions, heading_to_ego_route, mapped, neighbour_rows, param_size,
-                             second_change_columns, slot_size, split_rollouts)
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
+                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, heading_to_ego_route,
+                             mapped, param_size, second_change_columns, slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
@@ -456,8 +455,6 @@ class Predictor:
         heading = heading_to_ego_route(p, self.n_neighbours, m)
         for c, pred in enumerate(preds):
             pred.heading_to_ego_route = heading[:, c]
-            pred.blind_to_ego = self.blind_to_ego(pred, p[:, c])
-            pred.stop_clearance = self.stop_clearance(pred, p[:, c])
         for c, branch in zip(owner, preds[k:]):
             preds[c].branches.append(branch)
         if jacobians:
@@ -465,54 +462,6 @@ class Predictor:
         for pred in preds[:k]:
             pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled, self.spec.dt)
         return preds[:k]
-
-    def blind_to_ego(self, pred: Prediction, p: np.ndarray) -> np.ndarray:
-        """(N+1,): the moving neighbours whose IDM does not find the ego on their lane at the end.
-
-        highway-env's IDM brakes for a leader whose centre is on its lane (or, while it changes
-        lanes and is still nearer its old lane, on that one too); a turned ego with its centre
-        just past a lane line sticks its corner into the next lane, unseen by the traffic there.
-        Crashed neighbours never move again; the obstacle's row is False.
-        """
-        n, g = self.n_neighbours, self.geometry
-        x_e, y_e = pred.traj[0, 0, -1], pred.traj[0, 1, -1]
-        reach = g.lane_width / 2 + LANE_MARGIN
-        on_route = [abs(y_e - centre_y(g, x_e, r)) <= reach for r in (UPPER, LOWER, RAMP)]
-        q = p[:, None]
-        origin, target = neighbour_rows(q, n, "origin_route")[:, 0], neighbour_rows(q, n, "target_route")[:, 0]
-        switched = neighbour_rows(q, n, "switch_step")[:, 0] < self.spec.n_steps
-        moving = (neighbour_rows(q, n, "present")[:, 0] > 0.5) & (neighbour_rows(q, n, "crashed")[:, 0] < 0.5)
-        blind = np.zeros(n + 1, dtype=bool)
-        for j in np.flatnonzero(moving):
-            x_j, y_j = pred.traj[j + 1, 0, -1], pred.traj[j + 1, 1, -1]
-            o, t = int(origin[j]), int(target[j])
-            lanes = [o]
-            if switched[j]:  # still nearer its old lane: it brakes for the leaders on both
-                nearer_old = abs(y_j - centre_y(g, x_j, o)) < abs(y_j - centre_y(g, x_j, t))
-                lanes = [t, o] if nearer_old else [t]
-            blind[j] = not any(on_route[r] for r in lanes)
-        return blind
-
-    def stop_clearance(self, pred: Prediction, p: np.ndarray) -> np.ndarray:
-        """(N+1,): lateral clearance [m] between the ego stopped after the horizon and each
-        neighbour driving on its target lane's centre (the obstacle's row: inf).
-
-        The ego brakes to a stop at `ego_braking`, moving in y along its final heading, but
-        no further than its target lane's centre, and keeps its final heading's extent.
-        """
-        n, g = self.n_neighbours, self.geometry
-        x_e, y_e, psi, v_e = pred.traj[0, :, -1]
-        travel = v_e ** 2 / (2 * self.ego_braking) * math.sin(psi)
-        to_centre = centre_y(g, x_e, int(p[EGO_PARAMS.index("target_route")])) - y_e
-        if travel * to_centre > 0 and abs(travel) > abs(to_centre):
-            travel = to_centre
-        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
-        target = neighbour_rows(p[:, None], n, "target_route")[:, 0]
-        clearance = np.full(n + 1, np.inf)
-        for j in range(n):
-            lane_y = centre_y(g, pred.traj[j + 1, 0, -1], int(target[j]))
-            clearance[j] = abs(y_e + travel - lane_y) - half_e - VEHICLE_WIDTH / 2
-        return clearance
 
     def _rollouts(self, z0: np.ndarray, p: np.ndarray, u: np.ndarray) -> list[Prediction]:
         """Roll out each column of p and u from z0; columns without a second lane change on the cheaper function."""

@@ -27,7 +27,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import VEHICLE_WIDTH, Prediction
+from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
@@ -225,15 +225,22 @@ class Shield:
 
         A follower whose IDM does not see the ego (`Prediction.blind_to_ego`) will not brake
         for it, so no stopping distance makes such a stop safe: the terminal condition fails
-        while the stopped ego is within the lateral margin of that follower's lane
-        (`Prediction.stop_clearance`). Typically a slow lane change, turned hard, stopped short
-        of a queue with a corner in the lane it left (hard env seed 100055). Not a row of the
-        QP: no acceleration correction turns the ego, but other actions can.
+        while the stopped ego is within the lateral margin of that follower's lane. Typically
+        a slow lane change, turned hard, stopped short of a queue with a corner in the lane it
+        left (hard env seed 100055). The ego's stop: braking at a_min, moving in y along its
+        final heading (no further than its target lane's centre), keeping its turned extent.
+        Not a row of the QP: no acceleration correction turns the ego, but other actions can.
         """
         if pred.blind_to_ego is None:
             return np.zeros(pred.gaps.shape[0], dtype=bool)
-        dx = pred.terminal[3::2]
-        return pred.blind_to_ego & (dx < 0) & (pred.stop_clearance < self.settings.lateral_margin)
+        _, y_e, psi, v_e = pred.traj[0, :, -1]
+        travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
+        to_centre = pred.ego_lane_y - y_e
+        if travel * to_centre > 0 and abs(travel) > abs(to_centre):
+            travel = to_centre
+        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
+        clearance = np.abs(y_e + travel - pred.lane_y) - half_e - VEHICLE_WIDTH / 2
+        return pred.blind_to_ego & (pred.terminal[3::2] < 0) & (clearance < self.settings.lateral_margin)
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,

@@ -270,3 +270,29 @@ def test_heading_to_ego_route_flags_changes_onto_the_target_route_within_the_hor
     (pred,) = shield.predictor.predict(snap, [IDLE])
     flags = {v: bool(pred.heading_to_ego_route[j]) for j, v in enumerate(snap.neighbours) if v is not None}
     assert flags[onto] and sum(flags.values()) == 1 and not pred.heading_to_ego_route[-1]
+
+
+@pytest.mark.parametrize("ego_y, heading, flagged", [
+    (3.12, 0.61, True),  # centre past lane 0's reach (3 m), a corner deep in lane 0: unseen and in its way
+    (2.9, 0.61, False),  # centre still on lane 0 for its IDM: seen, it brakes
+    (4.0, 0.0, False),  # straight on lane 1: unseen by lane 0, but clear of it
+])
+def test_the_ego_may_not_stop_turned_across_the_lane_line_of_a_follower_blind_to_it(empty_env, ego_y, heading, flagged):
+    # Hard env seed 100055: the ego stopped mid lane change, turned 0.61 rad, centre at y = 3.12;
+    # a car creeping up lane 0 behind it did not count it as its leader and hit its rear corner.
+    ego = move_ego(empty_env, ("a", "b", 1), 100.0, 0.0)
+    ego.position = np.array([100.0, ego_y])
+    ego.heading = heading
+    ego.target_speed = 0.0  # IDLE holds it still
+    follower = place(empty_env, ("a", "b", 0), 85.0, 3.0, enable_lane_change=False)
+    shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)
+    snap = shield.predictor.snapshot(empty_env)
+    (pred,) = shield.predictor.predict(snap, [IDLE])
+    j = snap.neighbours.index(follower)
+    assessment = shield.assess(pred)
+    assert pred.blind_to_ego[j] == (ego_y > 3.0)
+    assert shield.stops_unseen(pred)[j] == flagged
+    # Within the horizon the creeping car stays clear: only the new terminal rule fails the stop.
+    assert assessment.collision_free(shield.settings.d_min)
+    assert assessment.terminal_ok == (not flagged)
