@@ -397,44 +397,33 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
 
 
 def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
-    """final(z, p) -> (terminal, dy_target, blind, lane_y, ego_lane_y) from the states at the end of the horizon.
+    """final(z, p) -> (terminal, dy_target, moving, lane_y, ego_lane_y) from the states at the end of the horizon.
 
-    blind: (N+1,) 1 for a moving neighbour whose IDM does not find the ego on its lanes then:
-    highway-env's IDM brakes for a leader whose centre is on its lane (or, while it changes
-    lanes and is still nearer its old lane, on that one too), so a turned ego with its centre
-    just past a lane line puts a corner into the next lane unseen. Crashed neighbours never
-    move again; the obstacle's entry is 0. lane_y: (N+1,) the centre y of each neighbour's
-    target lane at its x (the obstacle's own y); ego_lane_y: that of the ego's target route.
+    moving: (N+1,) 1 for a neighbour that is present and not crashed (a crashed one never
+    moves again), 0 for the obstacle; lane_y: (N+1,) the centre y of each neighbour's target
+    lane at its x (the obstacle's own y); ego_lane_y: that of the ego's target route.
     """
     n = spec.n_neighbours
     z, p = ca.SX.sym("z", 4 * (n + 1)), ca.SX.sym("p", param_size(n))
     ego_route, obs_x, obs_y = p[1], p[-3], p[-2]
     states = [tuple(z[4 * i + k] for k in range(4)) for i in range(n + 1)]
     ego = states[0]
-    reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1), as in _leader
     terminal = [ego[3], ego[0]]
-    dy_target, blind, lane_y = [], [], []
+    dy_target, moving, lane_y = [], [], []
     for i, o in enumerate(states[1:]):
         terminal += [o[3], o[0] - ego[0]]
         dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
-        q = dict(zip(NEIGHBOUR_PARAMS, (p[len(EGO_PARAMS) + i * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n)) + k]
-                                        for k in range(len(NEIGHBOUR_PARAMS)))))
-        own = _lane_distances(g, o)
-        on_origin = ca.fabs(ego[1] - _route_centre_y(g, ego[0], q["origin_route"])) <= reach
-        on_target = ca.fabs(ego[1] - _route_centre_y(g, ego[0], q["target_route"])) <= reach
-        nearer_origin = _pick(q["origin_route"], *own) < _pick(q["target_route"], *own)
-        switched = q["switch_step"] < spec.n_steps
-        sees = ca.if_else(switched, ca.logic_or(on_target, ca.logic_and(nearer_origin, on_origin)), on_origin)
-        moving = ca.logic_and(q["present"] > 0.5, q["crashed"] < 0.5)
-        blind.append(ca.if_else(ca.logic_and(moving, ca.logic_not(sees)), 1.0, 0.0))
-        lane_y.append(_route_centre_y(g, o[0], q["target_route"]))
+        base = len(EGO_PARAMS) + i * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
+        present, crashed = (p[base + NEIGHBOUR_PARAMS.index(k)] for k in ("present", "crashed"))
+        moving.append(ca.if_else(ca.logic_and(present > 0.5, crashed < 0.5), 1.0, 0.0))
+        lane_y.append(_route_centre_y(g, o[0], p[base + NEIGHBOUR_PARAMS.index("target_route")]))
     terminal += [ca.SX(0.0), obs_x - ego[0]]
     dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
-    blind.append(ca.SX(0.0))
+    moving.append(ca.SX(0.0))
     lane_y.append(obs_y)
-    outs = [terminal, dy_target, blind, lane_y, [_route_centre_y(g, ego[0], ego_route)]]
+    outs = [terminal, dy_target, moving, lane_y, [_route_centre_y(g, ego[0], ego_route)]]
     return ca.Function("final", [z, p], [ca.densify(ca.vertcat(*o)) for o in outs],
-                       ["z", "p"], ["terminal", "dy_target", "blind", "lane_y", "ego_lane_y"], {"cse": True})
+                       ["z", "p"], ["terminal", "dy_target", "moving", "lane_y", "ego_lane_y"], {"cse": True})
 
 
 def external_indices(n: int) -> list[int]:
@@ -463,7 +452,7 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: 
     lateral clearances between those boxes; a_ego: (M,) ego accelerations applied;
     terminal: final ego speed and x, then each object's final speed and x_j − x_e;
     dy_target: (N+1,) each object's final lateral offset from the ego's target route;
-    blind, lane_y, ego_lane_y: see build_final.
+    moving, lane_y, ego_lane_y: see build_final.
     """
     n, T, M = spec.n_neighbours, spec.horizon, spec.n_steps
     nz = 4 * (n + 1)
@@ -606,7 +595,7 @@ class Prediction:
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
     heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (heading_to_ego_route)
-    blind_to_ego: np.ndarray | None = None  # (N+1,) moving neighbours whose IDM misses the ego at the end (build_final)
+    moving: np.ndarray | None = None  # (N+1,) present, uncrashed neighbours (build_final)
     lane_y: np.ndarray | None = None  # (N+1,) centre y of each neighbour's target lane at the end (build_final)
     ego_lane_y: float = 0.0  # centre y of the ego's target route at the end
     jac_gaps: np.ndarray | None = None  # (N+1, M, T_n) d gap / d u, neighbours held on their paths
@@ -617,11 +606,11 @@ class Prediction:
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
-    traj, gaps, dy, a_ego, terminal, dy_target, blind, lane_y, ego_lane_y = (np.asarray(o) for o in outs)
+    traj, gaps, dy, a_ego, terminal, dy_target, moving, lane_y, ego_lane_y = (np.asarray(o) for o in outs)
     return [Prediction(traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
                        gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
                        a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c],
-                       blind_to_ego=blind[:, c] > 0.5, lane_y=lane_y[:, c], ego_lane_y=float(ego_lane_y[0, c]))
+                       moving=moving[:, c] > 0.5, lane_y=lane_y[:, c], ego_lane_y=float(ego_lane_y[0, c]))
             for c in range(k)]
 
 

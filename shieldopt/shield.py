@@ -27,7 +27,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
+from shieldopt.model import LANE_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
@@ -223,24 +223,28 @@ class Shield:
     def stops_unseen(self, pred: Prediction) -> np.ndarray:
         """(N+1,): the followers in whose way the ego would stop, unseen, braking after the horizon.
 
-        A follower whose IDM does not see the ego (`Prediction.blind_to_ego`) will not brake
-        for it, so no stopping distance makes such a stop safe: the terminal condition fails
-        while the stopped ego is within the lateral margin of that follower's lane. Typically
-        a slow lane change, turned hard, stopped short of a queue with a corner in the lane it
-        left (hard env seed 100055). The ego's stop: braking at a_min, moving in y along its
-        final heading (no further than its target lane's centre), keeping its turned extent.
-        Not a row of the QP: no acceleration correction turns the ego, but other actions can.
+        highway-env's IDM brakes for a leader whose centre is on its lane (within a metre of
+        it), so a turned ego stopped with its centre just past a lane line has a corner in the
+        next lane that the traffic there does not see. Such a follower will not brake for
+        the ego, so no stopping distance makes the stop safe: the terminal condition fails.
+        Typically a slow lane change, turned hard, stopped short of a queue with a corner in
+        the lane it left (hard env seed 100055). The ego's stop: braking at a_min, moving in
+        y along its final heading (no further than its target lane's centre), keeping its
+        turned extent; the follower: on its target lane's centre. Not a row of the QP: no
+        acceleration correction turns the ego, but other actions can.
         """
-        if pred.blind_to_ego is None:
+        if pred.moving is None:
             return np.zeros(pred.gaps.shape[0], dtype=bool)
         _, y_e, psi, v_e = pred.traj[0, :, -1]
         travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
         to_centre = pred.ego_lane_y - y_e
         if travel * to_centre > 0 and abs(travel) > abs(to_centre):
             travel = to_centre
+        offset = np.abs(y_e + travel - pred.lane_y)  # from each follower's lane centre
+        unseen = offset > self.predictor.geometry.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
         half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
-        clearance = np.abs(y_e + travel - pred.lane_y) - half_e - VEHICLE_WIDTH / 2
-        return pred.blind_to_ego & (pred.terminal[3::2] < 0) & (clearance < self.settings.lateral_margin)
+        in_the_way = offset - half_e - VEHICLE_WIDTH / 2 < self.settings.lateral_margin
+        return pred.moving & (pred.terminal[3::2] < 0) & unseen & in_the_way
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,

@@ -291,7 +291,6 @@ def test_the_ego_may_not_stop_turned_across_the_lane_line_of_a_follower_blind_to
     (pred,) = shield.predictor.predict(snap, [IDLE])
     j = snap.neighbours.index(follower)
     assessment = shield.assess(pred)
-    assert pred.blind_to_ego[j] == (ego_y > 3.0)
     assert shield.stops_unseen(pred)[j] == flagged
     # Within the horizon the creeping car stays clear: only the new terminal rule fails the stop.
     assert assessment.collision_free(shield.settings.d_min)
