@@ -233,18 +233,19 @@ class Shield:
         turned extent; the follower: on its target lane's centre. Not a row of the QP: no
         acceleration correction turns the ego, but other actions can.
         """
-        if pred.moving is None:
-            return np.zeros(pred.gaps.shape[0], dtype=bool)
         _, y_e, psi, v_e = pred.traj[0, :, -1]
+        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
+        reach = self.predictor.geometry.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+        if pred.moving is None or half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin <= reach:
+            # Only a turned ego (about 0.2 rad and more) reaches that far past its centre.
+            return np.zeros(pred.gaps.shape[0], dtype=bool)
         travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
         to_centre = pred.ego_lane_y - y_e
         if travel * to_centre > 0 and abs(travel) > abs(to_centre):
             travel = to_centre
         offset = np.abs(y_e + travel - pred.lane_y)  # from each follower's lane centre
-        unseen = offset > self.predictor.geometry.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
-        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
         in_the_way = offset - half_e - VEHICLE_WIDTH / 2 < self.settings.lateral_margin
-        return pred.moving & (pred.terminal[3::2] < 0) & unseen & in_the_way
+        return pred.moving & (pred.terminal[3::2] < 0) & (offset > reach) & in_the_way
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,
