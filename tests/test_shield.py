@@ -295,3 +295,21 @@ def test_the_ego_may_not_stop_turned_across_the_lane_line_of_a_follower_blind_to
     # Within the horizon the creeping car stays clear: only the new terminal rule fails the stop.
     assert assessment.collision_free(shield.settings.d_min)
     assert assessment.terminal_ok == (not flagged)
+
+
+@pytest.mark.parametrize("speed, flagged", [(0.0, True), (25.0, False)])
+def test_a_fast_lane_change_is_not_held_to_the_unseen_stop_rule(empty_env, speed, flagged):
+    # The ego, turned 0.4 rad towards lane 1 (centre y = 4), centre at y = 7.2: off lane 1 for its
+    # IDM (more than 3 m from the centre), but with a corner within the margin of the follower's
+    # lane. Stopped there, the follower 10 m behind would not brake for it; at 25 m/s its stop
+    # takes it onto lane 1, where the follower sees it (medium env seed 200000's merges at speed).
+    m = 21
+    traj = np.zeros((2, 4, m + 1))
+    traj[0, :, -1] = (100.0, 7.2, -0.4, speed)
+    traj[1, :, -1] = (90.0, 4.0, 0.0, 20.0)
+    pred = Prediction(traj=traj, gaps=np.full((2, m), 5.0), dy=np.full((2, m), 2.0), a_ego=np.zeros(m),
+                      terminal=np.array([speed, 100.0, 20.0, -10.0, 0.0, 80.0]), dy_target=np.zeros(2),
+                      moving=np.array([True, False]), lane_y=np.array([4.0, 0.0]), ego_lane_y=4.0)
+    shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)
+    assert shield.stops_unseen(pred).tolist() == [flagged, False]
