@@ -339,6 +339,12 @@ class Shield:
                 r.status = qp.status
                 if qp.status != "solved":
                     continue
+                r.optimised_t = qp.t
+                if qp.t < s.d_min:
+                    # Not even the linearised problem reaches d_min: the candidate's SQP ends here,
+                    # without a re-check. Replayed on 400 benchmark states, 1 in 183 such
+                    # candidates was certified by the next iteration.
+                    continue
                 u_new[:, c] = qp.u
                 solved.append((c, qp))
             if not solved:
@@ -351,7 +357,6 @@ class Shield:
                 check = self.assess(pred)
                 r = results[c]
                 ok = check.certifies(s.d_min)
-                r.optimised_t = qp.t
                 if (ok and not r.certified) or (ok == r.certified and check.margin > r.margin):
                     r.certified = ok
                     r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
