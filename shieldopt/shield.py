@@ -11,8 +11,9 @@
   small QP over an acceleration correction u that maximises its minimum gap,
   under acceleration bounds and a terminal safe-stop constraint, linearised
   from the CasADi model and re-checked on the nonlinear model (a few SQP
-  iterations, none more once the QP's optimum falls below d_min). The proposed action is kept if certified; else the certified
-  action with the largest margin; else the fallback: the candidate whose
+  iterations, none more once the QP's optimum falls below d_min). The proposed
+  action is kept if certified; else the certified action with the largest
+  margin; else the fallback: the candidate whose
   predicted collision comes latest (then the largest gap), braking at a_min,
   uncertified. The shield never raises on a bad state.
 """
