@@ -71,6 +71,28 @@ def test_fallback_brakes_when_the_solver_fails(empty_env, monkeypatch):
     assert "no candidate is certified" in cert.reason
 
 
+def test_a_qp_optimum_below_d_min_ends_the_candidates_sqp_without_a_recheck(empty_env, monkeypatch):
+    slow_leader_state(empty_env)
+    for s in (40.0, 50.0, 60.0):
+        place(empty_env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
+    empty_env.unwrapped.road.vehicles[1].speed = 0.0
+    # Every QP reports an optimum 1 m below d_min.
+    solve = MarginQP.solve
+    monkeypatch.setattr(MarginQP, "solve", lambda self, **kw: replace(solve(self, **kw), t=-1.0))
+    shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)
+    rechecked = []
+    predict = shield.predictor.predict
+    monkeypatch.setattr(shield.predictor, "predict", lambda snap, actions, corrections=None, jacobians=False: (
+        rechecked.append(corrections is not None and np.any(corrections != 0)), predict(snap, actions, corrections, jacobians))[1])
+    cert = shield.certify_action(empty_env, FASTER).certificate
+    solved = [c for c in cert.candidates if c.status == "solved"]
+    assert solved and all(c.iterations > 0 and c.optimised_t == -1.0 for c in solved)
+    # No solved candidate's correction was rolled out or kept: the only corrected roll-outs are the braking plans.
+    assert all(c.correction == [0.0] * shield.settings.horizon for c in solved if not c.certified)
+    assert sum(rechecked) <= 1
+
+
 def test_a_stopped_ego_is_certified_holding_still(empty_env):
     # Stopped 3.5 m behind the obstacle, a stopped car beside it: every action's nominal roll-out
     # drives into something, and holding still needs u = a_min - KP_A·v_target, far beyond what the
