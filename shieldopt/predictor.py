@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
@@ -130,6 +131,15 @@ def _standstill_off(v, lane_index) -> float:
 def _lanes_beside(lanes: set[int]) -> set[int]:
     """The lane numbers `lanes` and the ones next to them."""
     return {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
+
+
+def _longitudinal(lane):
+    """`lambda position: lane.local_coordinates(position)[0]`, in plain floats for a straight or
+    sine lane (whose longitudinal coordinate is the straight one's): a tenth of the time."""
+    if not isinstance(lane, StraightLane):
+        return lambda position: lane.local_coordinates(position)[0]
+    (x0, y0), (dx, dy) = lane.start.tolist(), lane.direction.tolist()
+    return lambda position: (position[0] - x0) * dx + (position[1] - y0) * dy
 
 
 def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
@@ -421,13 +431,18 @@ class Predictor:
         ego, n = base.vehicle, self.n_neighbours
         lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
         near_lanes = _lanes_beside(lanes)
-        x_e, y_e = ego.position
-        near = [v for v in base.road.vehicles if v is not ego
-                and math.sqrt((v.position[0] - x_e) ** 2 + (v.position[1] - y_e) ** 2) < base.PERCEPTION_DISTANCE
-                and scenario.lane_number(v.lane_index) in near_lanes]
-        lane = ego.lane  # ordered as by ego.lane_distance_to
-        s_e = lane.local_coordinates(ego.position)[0]
-        near.sort(key=lambda v: abs(lane.local_coordinates(v.position)[0] - s_e))
+        x_e, y_e = ego.position.tolist()
+        near = []
+        for v in base.road.vehicles:
+            if v is ego:
+                continue
+            x, y = v.position.tolist()
+            if (math.sqrt((x - x_e) ** 2 + (y - y_e) ** 2) < base.PERCEPTION_DISTANCE
+                    and scenario.lane_number(v.lane_index) in near_lanes):
+                near.append(v)
+        along = _longitudinal(ego.lane)  # ordered as by ego.lane_distance_to
+        s_e = along(ego.position)
+        near.sort(key=lambda v: abs(along(v.position) - s_e))
         near = near[:n]
         return near + [None] * (n - len(near))
 
