@@ -79,8 +79,13 @@ def slot_size(n: int) -> int:
     return n + 1 + len(SLOT_PARAMS)
 
 
+def neighbour_offset(n: int, i):
+    """Where neighbour i's block in p starts: its NEIGHBOUR_PARAMS, then its two leader slots."""
+    return len(EGO_PARAMS) + i * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
+
+
 def param_size(n: int) -> int:
-    return len(EGO_PARAMS) + n * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n)) + 3
+    return neighbour_offset(n, n) + 3  # the N neighbour blocks, then the obstacle's x, y and presence
 
 
 @dataclass(frozen=True)
@@ -313,7 +318,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     same results wherever every first_route equals its origin_route, for less work.
     """
     n, dt = spec.n_neighbours, spec.dt
-    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
     n_p = param_size(n)
     s_sym = ca.SX.sym("s", 4 * (n + 1) + 4 * n)
     p_sym = ca.SX.sym("p", n_p)
@@ -322,7 +327,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     ego_vt, ego_route = p_sym[0], p_sym[1]
     nb, slots = [], []
     for i in range(n):
-        base = n_ego + i * (n_nb + 2 * n_slot)
+        base = neighbour_offset(n, i)
         nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
         slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
     obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
@@ -413,7 +418,7 @@ def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
     for i, o in enumerate(states[1:]):
         terminal += [o[3], o[0] - ego[0]]
         dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
-        base = len(EGO_PARAMS) + i * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
+        base = neighbour_offset(n, i)
         present, crashed = (p[base + NEIGHBOUR_PARAMS.index(k)] for k in ("present", "crashed"))
         moving.append(ca.if_else(ca.logic_and(present > 0.5, crashed < 0.5), 1.0, 0.0))
         lane_y.append(_route_centre_y(g, o[0], p[base + NEIGHBOUR_PARAMS.index("target_route")]))
@@ -428,11 +433,11 @@ def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
 
 def external_indices(n: int) -> list[int]:
     """Where in p each unmodelled leader's starting [x, speed] sits, in the step state's order."""
-    n_ego, n_nb, n_slot = len(EGO_PARAMS), len(NEIGHBOUR_PARAMS), slot_size(n)
+    n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
     idx = []
     for i in range(n):
         for r in range(2):
-            slot = n_ego + i * (n_nb + 2 * n_slot) + n_nb + r * n_slot
+            slot = neighbour_offset(n, i) + n_nb + r * n_slot
             idx += [slot + n + 1 + SLOT_PARAMS.index(name) for name in ("external_x", "external_speed")]
     return idx
 
@@ -530,8 +535,7 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
 
 def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:
     """(N, K): the NEIGHBOUR_PARAMS entry `name` of every neighbour, from p (n_p, K)."""
-    bases = len(EGO_PARAMS) + np.arange(n) * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
-    return p[bases + NEIGHBOUR_PARAMS.index(name)]
+    return p[neighbour_offset(n, np.arange(n)) + NEIGHBOUR_PARAMS.index(name)]
 
 
 def heading_to_ego_route(p: np.ndarray, n: int, n_steps: int) -> np.ndarray:

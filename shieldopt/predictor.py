@@ -18,7 +18,7 @@ from highway_env.road.lane import StraightLane
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, heading_to_ego_route,
-                             mapped, param_size, second_change_columns, slot_size, split_rollouts)
+                             mapped, neighbour_offset, param_size, second_change_columns, slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
@@ -240,7 +240,7 @@ class Predictor:
                    if v is not None and Geometry.route_of(predicted[id(v)][0]) != Geometry.route_of(v.lane_index)}
         modelled = []  # (slot, parameter offset, vehicle, road index, target lane, switch step)
         for j, v in enumerate(neighbours):
-            base_p = len(EGO_PARAMS) + j * (n_nb + 2 * n_slot)
+            base_p = neighbour_offset(n, j)
             if v is None:
                 z0[4 * (j + 1):4 * (j + 2)] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0, 0.0)
                 params[base_p + NEIGHBOUR_PARAMS.index("switch_step")] = spec.n_steps
