@@ -127,6 +127,11 @@ class Geometry:
             speed_limit=float(merge.speed_limit), obstacle_length=float(Obstacle.LENGTH),
         )
 
+    @property
+    def on_lane_reach(self) -> float:
+        """How far from a lane's centre highway-env counts a car on it (AbstractLane.on_lane(margin=1))."""
+        return self.lane_width / 2 + LANE_MARGIN
+
     @staticmethod
     def route_of(lane_index) -> int:
         """Route id (UPPER, LOWER or RAMP) of a highway-env lane index."""
@@ -293,7 +298,7 @@ def _leader(g, me, candidates, route):
     """Nearest candidate ahead on `route` within the search window: (distance, speed along me, found)."""
     x = me[0]
     lo, hi = _search_window(g, x, route)
-    reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+    reach = g.on_lane_reach
     best_d, best_v, found = ca.SX(1e9), ca.SX(0.0), ca.SX(0.0)
     for cx, cy, present, along, pinned in candidates:
         on_route = ca.logic_or(ca.fabs(cy - _route_centre_y(g, cx, route)) <= reach, pinned > 0.5)

@@ -28,7 +28,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import LANE_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
+from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
@@ -236,7 +236,7 @@ class Shield:
         """
         _, y_e, psi, v_e = pred.traj[0, :, -1]
         half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
-        reach = self.predictor.geometry.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+        reach = self.predictor.geometry.on_lane_reach
         if pred.moving is None or half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin <= reach:
             # Only a turned ego (about 0.2 rad and more) reaches that far past its centre.
             return np.zeros(pred.gaps.shape[0], dtype=bool)

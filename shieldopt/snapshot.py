@@ -23,7 +23,7 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from shieldopt import scenario
 from shieldopt.model import (IDM_COMFORT_ACC_MAX, IDM_COMFORT_ACC_MIN, IDM_DELTA, IDM_DISTANCE_WANTED,
-                                 IDM_TIME_WANTED, LANE_MARGIN, LOWER, NOT_ZERO, RAMP, UPPER, VEHICLE_LENGTH,
+                                 IDM_TIME_WANTED, LOWER, NOT_ZERO, RAMP, UPPER, VEHICLE_LENGTH,
                                  Geometry)
 
 
@@ -106,7 +106,7 @@ class RoadArrays:
 
     def __post_init__(self) -> None:
         g = self.geometry
-        reach = g.lane_width / 2 + LANE_MARGIN  # AbstractLane.on_lane(margin=1)
+        reach = g.on_lane_reach
         self._x, self._y = self.x.tolist(), self.y.tolist()
         on_route = {r: [abs(y - centre) <= reach for y in self._y]  # straight routes: centre_y is constant
                     for r, centre in ((UPPER, g.upper_y), (LOWER, g.lower_y))}
@@ -206,7 +206,7 @@ class RoadArrays:
     def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float, float]:
         """The follower's index, and i's and its x at t."""
         g = self.geometry
-        reach = g.lane_width / 2 + LANE_MARGIN
+        reach = g.on_lane_reach
         x_i = self._x[i] + self._vx[i] * t
         lo, _ = search_window(g, x_i, route)
         rear, x_rear = None, 0.0
