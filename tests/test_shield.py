@@ -26,6 +26,14 @@ def slow_leader_state(env):
     place(env, ("a", "b", 1), 50.0 + 5.0 + 12.0, 12.0, enable_lane_change=False, target_speed=12.0)
 
 
+def boxed_in_state(env):
+    """The slow-leader state boxed in: vehicles beside the ego on the upper lane, the leader stopped."""
+    slow_leader_state(env)
+    for s in (40.0, 50.0, 60.0):
+        place(env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
+    env.unwrapped.road.vehicles[1].speed = 0.0
+
+
 @pytest.mark.parametrize("kind", ["heuristic", "optimisation"])
 def test_a_safe_action_is_left_unchanged(empty_env, kind):
     move_ego(empty_env, ("a", "b", 1), 50.0, 25.0)
@@ -53,11 +61,7 @@ def test_a_predicted_collision_triggers_substitution_with_a_larger_margin(empty_
 
 
 def test_fallback_brakes_when_the_solver_fails(empty_env, monkeypatch):
-    slow_leader_state(empty_env)
-    # Boxed in: vehicles beside the ego on the upper lane, a stopped car right ahead.
-    for s in (40.0, 50.0, 60.0):
-        place(empty_env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
-    empty_env.unwrapped.road.vehicles[1].speed = 0.0
+    boxed_in_state(empty_env)
     # OSQP fails every solve: one iteration, and the status a failure (one iteration does solve
     # a program whose warm-start guess is already optimal).
     solve = MarginQP.solve
@@ -72,10 +76,7 @@ def test_fallback_brakes_when_the_solver_fails(empty_env, monkeypatch):
 
 
 def test_a_qp_optimum_below_d_min_ends_the_candidates_sqp_without_a_recheck(empty_env, monkeypatch):
-    slow_leader_state(empty_env)
-    for s in (40.0, 50.0, 60.0):
-        place(empty_env, ("a", "b", 0), s, 25.0, enable_lane_change=False)
-    empty_env.unwrapped.road.vehicles[1].speed = 0.0
+    boxed_in_state(empty_env)
     # Every QP reports an optimum 1 m below d_min.
     solve = MarginQP.solve
     monkeypatch.setattr(MarginQP, "solve", lambda self, **kw: replace(solve(self, **kw), t=-1.0))
