@@ -10,7 +10,7 @@ highway-env's own simulation.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 
 @dataclass
@@ -30,6 +30,14 @@ class CandidateResult:
     first_violation_step: int | None = None  # first simulation step with a gap below d_min
     correction: list[float] = field(default_factory=list)  # u* per policy step [m/s²]
     certified: bool = False
+    # The action with the same targets (target speed and lane) whose roll-outs and QPs this result
+    # is a copy of; its iterations and solve_ms count there. None: worked out for this action.
+    same_as: int | None = None
+
+    def copied_for(self, action: int) -> "CandidateResult":
+        """This result, for another action with the same targets (see `same_as`)."""
+        return replace(self, action=action, iterations=0, solve_ms=0.0, same_as=self.action,
+                       binding=None if self.binding is None else list(self.binding), correction=list(self.correction))
 
 
 @dataclass

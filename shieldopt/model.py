@@ -540,7 +540,14 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
 
 def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:
     """(N, K): the NEIGHBOUR_PARAMS entry `name` of every neighbour, from p (n_p, K)."""
-    return p[neighbour_offset(n, np.arange(n)) + NEIGHBOUR_PARAMS.index(name)]
+    return p[_neighbour_rows_index(n, name)]
+
+
+@lru_cache(maxsize=64)
+def _neighbour_rows_index(n: int, name: str) -> np.ndarray:
+    index = neighbour_offset(n, np.arange(n)) + NEIGHBOUR_PARAMS.index(name)
+    index.flags.writeable = False  # shared by every caller
+    return index
 
 
 def heading_to_ego_route(p: np.ndarray, n: int, n_steps: int) -> np.ndarray:
@@ -579,6 +586,7 @@ class BufferedFunction:
             self._buf.set_res(i, memoryview(a.reshape(-1, order="F")))
 
     def __call__(self, *args) -> list[np.ndarray]:
+        """Evaluate; each argument has the input's shape, or broadcasts to it (a column for every candidate)."""
         for dst, src in zip(self._in, args):
             dst[...] = np.reshape(src, dst.shape, order="F") if np.ndim(src) < 2 else src
         self._trigger()

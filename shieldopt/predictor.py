@@ -147,25 +147,27 @@ def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
     return (0.0, 0.0, 0.0) if k is None else (1.0, arrays.x[k], arrays.speed[k])
 
 
-def unmodelled_gaps(pred: Prediction, envelope, dt: float) -> np.ndarray:
-    """Per simulation step, a lower bound on the gap to any unmodelled vehicle (inf if there is none).
+def unmodelled_gaps(ego_traj: np.ndarray, envelope, dt: float) -> np.ndarray:
+    """(K, M): per roll-out and simulation step, a lower bound on the gap to any unmodelled
+    vehicle (inf if there is none); `ego_traj` (K, 4, M+1): the roll-outs' ego trajectories.
 
     Like the modelled gaps, it loses what one step (`dt`) closes of it at the most the vehicle's
     speed bounds allow: highway-env declares a crash when the boxes, moved on by one step, would
     intersect.
     """
-    m = pred.gaps.shape[1]
+    k, m = ego_traj.shape[0], ego_traj.shape[2] - 1
     if envelope is None:
-        return np.full(m, np.inf)
+        return np.full((k, m), np.inf)
     lo, hi, half, v_lo, v_hi = envelope
-    x_e, psi, v_e = pred.traj[0, 0, 1:], pred.traj[0, 2, 1:], pred.traj[0, 3, 1:]
+    # (K, 1, M) against the vehicles' (n_u, M): every roll-out in one pass.
+    x_e, psi, v_e = ego_traj[:, None, 0, 1:], ego_traj[:, None, 2, 1:], ego_traj[:, None, 3, 1:]
     half_e = VEHICLE_LENGTH / 2 * np.abs(np.cos(psi)) + VEHICLE_WIDTH / 2 * np.abs(np.sin(psi))
     # Distance from the ego's x to the interval the vehicle can reach; 0 inside it.
     ahead, behind = lo - x_e, x_e - hi
     reach = np.maximum(np.maximum(ahead, behind), 0.0)
     vx_e = v_e * np.cos(psi)
     closing = np.where(ahead >= behind, vx_e - v_lo, v_hi - vx_e)
-    return (reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt).min(axis=0)
+    return (reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt).min(axis=1)
 
 
 class Predictor:
@@ -465,7 +467,7 @@ class Predictor:
         for c, a in enumerate(columns):
             p[0, c], p[1, c] = snap.ego_targets[a][:2]
         if owner:
-            u = np.hstack([u, u[:, owner]])
+            u = u[:, list(range(k)) + owner]
         preds = self._rollouts(snap.z0, p, u)
         heading = heading_to_ego_route(p, self.n_neighbours, m)
         for c, pred in enumerate(preds):
@@ -473,9 +475,10 @@ class Predictor:
         for c, branch in zip(owner, preds[k:]):
             preds[c].branches.append(branch)
         if jacobians:
-            self.attach_jacobians(preds[:k], np.repeat(snap.z0[:4, None], k, axis=1), p[:len(EGO_PARAMS), :k], u[:, :k])
-        for pred in preds[:k]:
-            pred.unmodelled_gap = unmodelled_gaps(pred, snap.unmodelled, self.spec.dt)
+            self.attach_jacobians(preds[:k], snap.z0[:4, None], p[:len(EGO_PARAMS), :k], u[:, :k])
+        gaps = unmodelled_gaps(np.stack([pred.traj[0] for pred in preds[:k]]), snap.unmodelled, self.spec.dt)
+        for pred, gap in zip(preds[:k], gaps):
+            pred.unmodelled_gap = gap
         return preds[:k]
 
     def _rollouts(self, z0: np.ndarray, p: np.ndarray, u: np.ndarray) -> list[Prediction]:
@@ -484,19 +487,19 @@ class Predictor:
         preds = [None] * p.shape[1]
         for name, cols in (("rollout", np.flatnonzero(second)), ("rollout_one_change", np.flatnonzero(~second))):
             if cols.size:
-                z = np.repeat(z0[:, None], cols.size, axis=1)
-                outs = mapped(self.fns, name, cols.size)(z, p[:, cols], u[:, cols])
+                every = cols.size == p.shape[1]  # the usual case: no copies needed
+                outs = mapped(self.fns, name, cols.size)(z0[:, None], p if every else p[:, cols],
+                                                         u if every else u[:, cols])
                 for c, pred in zip(cols, split_rollouts(outs, cols.size, self.n_neighbours + 1, self.spec.n_steps)):
                     preds[c] = pred
         return preds
 
     def _ego_inputs(self, snap: Snapshot, actions: list[int], corrections: np.ndarray):
-        """The ego-only functions' inputs for these actions: its state, its EGO_PARAMS and u, one column each."""
+        """The ego-only functions' inputs for these actions: its state, its EGO_PARAMS and u (one column each)."""
         k = len(actions)
         u = np.asarray(corrections, dtype=float).reshape(self.spec.horizon, k)
-        z = np.repeat(snap.z0[:4, None], k, axis=1)
         p = np.array([snap.ego_targets[a][:len(EGO_PARAMS)] for a in actions]).T
-        return z, p, u
+        return snap.z0[:4, None], p, u  # the state broadcasts to every column
 
     def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:
         """The ego's accelerations per simulation step, (M, len(actions)): its own roll-out, the same as `predict`'s."""

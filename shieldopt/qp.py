@@ -19,7 +19,9 @@ when nothing else binds. A re-solve in the same SQP starts from OSQP's last
 iterate. Replayed on 675 QPs captured from the shield, this with α = 1 and a
 termination check every 10 iterations (instead of 1.6 and 25) halves OSQP's
 iterations: 118 against 237 on first solves, 71 against 115 on re-solves, in the
-mean. It also makes a decision independent of the ones before it.
+mean. With rho held fixed (`adaptive_rho` off: an adapted rho carries over from one solve to
+the next; fixing it took 1% fewer iterations on 400 benchmark states), it also makes a
+decision independent of the ones before it.
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ class MarginQP:
         lo[self.rows["term"]] = np.where(constrained, jac_slack @ u_lin - slack, -INF)
 
         values = self._values
-        values[:self._n_u_values] = u_rows.T.ravel()
+        values[:self._n_u_values].reshape(T, -1)[...] = u_rows.T
         if not (np.isfinite(values).all() and not np.isnan(lo).any() and not np.isnan(hi).any()):
             return QPResult("non-finite problem data", np.zeros(T), -INF, 0, 0.0)
         start = time.perf_counter()

@@ -53,7 +53,9 @@ class ShieldSettings:
     sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
     backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
     tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
-    osqp_max_iter: int = 1000
+    # On the benchmark's 400 states, 2 of 474 solved QPs took more than 400 iterations, and the 8
+    # that ran to 1,000 unsolved held up the slowest decisions by about a millisecond each.
+    osqp_max_iter: int = 400
     osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
 
     def __post_init__(self) -> None:
@@ -181,17 +183,21 @@ class Shield:
             constrained = constrained | b_constrained
             overlap = overlap | b_overlap
             stops_unseen = stops_unseen or self.stops_unseen(b).any()
-        masked = np.where(overlap, gaps, np.inf)
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
-        envelope = pred.unmodelled_gap if pred.unmodelled_gap is not None else np.full(gaps.shape[1], np.inf)
-        masked = np.vstack([masked, envelope])
+        masked = np.full((gaps.shape[0] + 1, gaps.shape[1]), np.inf)
+        np.copyto(masked[:-1], gaps, where=overlap)
+        if pred.unmodelled_gap is not None:
+            masked[-1] = pred.unmodelled_gap
         flat = int(np.argmin(masked))
         j, m = divmod(flat, masked.shape[1])
-        margin = float(min(masked[j, m], s.t_cap))
-        binding = [j, m + 1] if np.isfinite(masked[j, m]) else None
-        violations = np.flatnonzero((masked < s.d_min).any(axis=0))
-        first = int(violations[0]) + 1 if violations.size else None
-        terminal_ok = bool(np.all(slack[constrained] >= -1e-6)) and not stops_unseen
+        worst = float(masked[j, m])
+        margin = min(worst, s.t_cap)
+        binding = [j, m + 1] if math.isfinite(worst) else None
+        first = None
+        if not worst >= s.d_min:  # some step has a violation (or a NaN)
+            violations = np.flatnonzero((masked < s.d_min).any(axis=0))
+            first = int(violations[0]) + 1 if violations.size else None
+        terminal_ok = not stops_unseen and not (constrained & ~(slack >= -1e-6)).any()  # NaN fails
         return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac, source)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
@@ -206,20 +212,20 @@ class Shield:
           A follower already behind on the ego's lane is IDM's business, as on any road.
         """
         s = self.settings
-        v_e = pred.terminal[0]
+        v_e = float(pred.terminal[0])
         v_j = pred.terminal[2::2]
         dx = pred.terminal[3::2]
-        width = VEHICLE_WIDTH + s.lateral_margin
-        near = overlap[:, -1] | (np.abs(pred.dy_target) < width)
+        near = overlap[:, -1] | (np.abs(pred.dy_target) < VEHICLE_WIDTH + s.lateral_margin)
         if pred.heading_to_ego_route is not None:
-            near = near | pred.heading_to_ego_route
-        leaders = (dx > 0) & near
-        followers = (dx < 0) & near & ~overlap[:, 0]
-        b_e = -s.a_min
+            near |= pred.heading_to_ego_route
+        ahead = dx > 0
+        constrained = near & (ahead | ((dx < 0) & ~overlap[:, 0]))  # the leaders and those followers
+        stop_e = v_e ** 2 / (2 * -s.a_min)
+        v_j2 = v_j ** 2
         gap_t = pred.gaps[:, -1]
-        slack = np.where(dx > 0, gap_t - (v_e ** 2 / (2 * b_e) - v_j ** 2 / (2 * s.leader_braking)),
-                         gap_t - (v_j ** 2 / (2 * s.follower_braking) - v_e ** 2 / (2 * b_e)))
-        return slack, leaders | followers
+        slack = np.where(ahead, gap_t - (stop_e - v_j2 / (2 * s.leader_braking)),
+                         gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))
+        return slack, constrained
 
     def stops_unseen(self, pred: Prediction) -> np.ndarray:
         """(N+1,): the followers in whose way the ego would stop, unseen, braking after the horizon.
@@ -263,12 +269,15 @@ class Shield:
         if cand.certified:
             return cand, [cand]
         others = [a for a in ACTIONS if a != proposed]
-        results = [cand]
-        for a, pred in zip(others, self.predictor.predict(snap, others)):
+        twin = _twins(snap, [proposed] + others)
+        fresh = [a for a in others if twin[a] == a]
+        made = {proposed: cand}
+        for a, pred in zip(fresh, self.predictor.predict(snap, fresh)):
             assessment = self.assess(pred)
             c = self._candidate(a, assessment, "heuristic")
             c.certified = assessment.collision_free(d_min)
-            results.append(c)
+            made[a] = c
+        results = [cand] + [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in others]
         return _best(results, order, self.settings.tie_tolerance, certified_only=False), results
 
     # ----------------------------------------------------------- optimisation
@@ -284,7 +293,12 @@ class Shield:
         results = self._solve(snap, [proposed], nominal, [first])
         if results[0].certified:
             return results[0], results
-        results += self._solve(snap, [a for a in ACTIONS if a != proposed])
+        # An action whose targets (speed and lane) equal another's, say LANE_LEFT on the upper lane,
+        # has the same roll-outs and QPs: it takes a copy of that one's result.
+        others = [a for a in ACTIONS if a != proposed]
+        twin = _twins(snap, [proposed] + others)
+        made = {r.action: r for r in results + self._solve(snap, [a for a in others if twin[a] == a])}
+        results += [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in others]
         chosen = _best(results, order, s.tie_tolerance, certified_only=True)
         if chosen is None:  # last resort before the fallback: brake throughout
             self._try_braking(snap, results)
@@ -297,8 +311,11 @@ class Shield:
         if self._qps is None:
             s = self.settings
             # α = 1 and a check every 10 iterations: half the iterations of OSQP's defaults here (qp.py).
-            osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, max_iter=s.osqp_max_iter,
-                                 eps_abs=s.osqp_eps, eps_rel=s.osqp_eps, alpha=1.0, check_termination=10)
+            # A fixed rho: an adapted one carries over to the next solve, so a decision would depend
+            # on the ones before it (qp.py).
+            osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, adaptive_rho=False,
+                                 max_iter=s.osqp_max_iter, eps_abs=s.osqp_eps, eps_rel=s.osqp_eps, alpha=1.0,
+                                 check_termination=10)
             self._qps = {a: MarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
                          for a in ACTIONS}
         return self._qps[action]
@@ -395,7 +412,7 @@ class Shield:
         takes the speed controller's output to a_min, refined on its own roll-out.
         """
         s = self.settings
-        cols = [c for c, r in enumerate(results) if not r.certified]
+        cols = [c for c, r in enumerate(results) if not r.certified and r.same_as is None]
         if not cols:
             return
         starts = slice(0, None, self.predictor.spec.steps_per_action)
@@ -414,6 +431,10 @@ class Shield:
                 r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
                 r.first_violation_step = None
                 r.correction = [float(x) for x in u[:, j]]
+        made = {r.action: r for r in results if r.same_as is None}
+        for c, r in enumerate(results):
+            if r.same_as is not None and made[r.same_as].status == "braking plan":
+                results[c] = made[r.same_as].copied_for(r.action)
 
     # --------------------------------------------------------------- decision
     def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start) -> Decision:
@@ -452,8 +473,17 @@ def gap_jacobians(pred: Prediction, source: np.ndarray | None) -> np.ndarray:
     """The gap Jacobians of the roll-outs `source` names, gap by gap (`_Assessment.source`)."""
     if source is None:
         return pred.jac_gaps
-    jacs = np.stack([pred.jac_gaps] + [b.jac_gaps for b in pred.branches])
-    return np.take_along_axis(jacs, source[None, ..., None], axis=0)[0]
+    jac = pred.jac_gaps.copy()
+    for i, b in enumerate(pred.branches, start=1):
+        from_b = source == i
+        jac[from_b] = b.jac_gaps[from_b]
+    return jac
+
+
+def _twins(snap, actions: list[int]) -> dict[int, int]:
+    """For each action, the first of `actions` with the same ego targets: it has the same roll-outs."""
+    first: dict = {}
+    return {a: first.setdefault(snap.ego_targets[a], a) for a in actions}
 
 
 def _as_action(action) -> int:

@@ -1,5 +1,6 @@
 """The two shields: substitution, minimal intervention, the QP, the fallback, determinism."""
 
+import copy
 import itertools
 import json
 from dataclasses import replace
@@ -17,7 +18,7 @@ from shieldopt.wrapper import ShieldWrapper
 
 from conftest import move_ego, place
 
-IDLE, FASTER = 1, 3
+LANE_RIGHT, IDLE, FASTER = 2, 1, 3
 
 
 def slow_leader_state(env):
@@ -60,6 +61,55 @@ def test_a_predicted_collision_triggers_substitution_with_a_larger_margin(empty_
         assert decision.correction < 0 or decision.action != FASTER  # brakes, or takes another action
 
 
+@pytest.mark.parametrize("kind", ["heuristic", "optimisation"])
+def test_an_action_with_another_ones_targets_takes_a_copy_of_its_result(empty_env, kind):
+    # On the lower through lane LANE_RIGHT leads nowhere: its targets are IDLE's, so are its roll-outs.
+    boxed_in_state(empty_env)
+    shield = Shield(kind)
+    cert = shield.certify_action(empty_env, FASTER).certificate
+    by_action = {c.action: c for c in cert.candidates}
+    right, idle = by_action[LANE_RIGHT], by_action[IDLE]
+    assert right.same_as == IDLE and idle.same_as is None
+    assert right.iterations == 0 and right.solve_ms == 0.0
+    shared = ("nominal_margin", "margin", "terminal_ok", "status", "optimised_t", "binding",
+              "first_violation_step", "correction", "certified")
+    assert {f: getattr(right, f) for f in shared} == {f: getattr(idle, f) for f in shared}
+    assert right.correction is not idle.correction  # a copy, not the same list
+    # Worked out on its own, LANE_RIGHT comes to the same result.
+    alone = Shield(kind)
+    snap = alone.predictor.snapshot(empty_env)
+    if kind == "optimisation":
+        own = alone._solve(snap, [LANE_RIGHT])[0]
+    else:
+        own = alone._candidate(LANE_RIGHT, alone.assess(alone.predictor.predict(snap, [LANE_RIGHT])[0]), "heuristic")
+    assert own.margin == pytest.approx(idle.margin, abs=1e-9) and own.status == idle.status
+    assert own.correction == pytest.approx(idle.correction, abs=1e-9)
+
+
+def test_a_decision_does_not_depend_on_the_ones_before_it():
+    # OSQP keeps its step size rho fixed (an adapted rho would carry over to the next solve) and
+    # every first solve starts from the same guess: a shield that has decided other states decides
+    # each state as a fresh one does. With rho adaptation on, 27 of these 60 decisions differ.
+    env = shieldopt.make_env("hard", seed=3)
+    env.reset()
+    rng = np.random.default_rng(3)
+    used = Shield("optimisation")
+    for _ in range(60):
+        action = int(rng.integers(5))
+        state = copy.deepcopy(env.unwrapped)
+        after = used.certify_action(state, action).certificate
+        fresh = Shield("optimisation").certify_action(state, action).certificate
+        assert [(c.action, c.status, c.iterations, c.certified) for c in after.candidates] == [
+            (c.action, c.status, c.iterations, c.certified) for c in fresh.candidates]
+        for a, b in zip(after.candidates, fresh.candidates):
+            assert a.margin == pytest.approx(b.margin, abs=1e-9)
+            assert a.correction == pytest.approx(b.correction, abs=1e-9)
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    env.close()
+
+
 def test_fallback_brakes_when_the_solver_fails(empty_env, monkeypatch):
     boxed_in_state(empty_env)
     # OSQP fails every solve: one iteration, and the status a failure (one iteration does solve
@@ -88,7 +138,7 @@ def test_a_qp_optimum_below_d_min_ends_the_candidates_sqp_without_a_recheck(empt
         rechecked.append(corrections is not None and np.any(corrections != 0)), predict(snap, actions, corrections, jacobians))[1])
     cert = shield.certify_action(empty_env, FASTER).certificate
     solved = [c for c in cert.candidates if c.status == "solved"]
-    assert solved and all(c.iterations > 0 and c.optimised_t == -1.0 for c in solved)
+    assert solved and all(c.optimised_t == -1.0 and (c.iterations > 0) == (c.same_as is None) for c in solved)
     # No solved candidate's correction was rolled out or kept: the only corrected roll-outs are the braking plans.
     assert all(c.correction == [0.0] * shield.settings.horizon for c in solved if not c.certified)
     assert sum(rechecked) <= 1
