@@ -517,6 +517,22 @@ def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
     return ca.Function("sensitivity", [z, p, u], [ca.densify(o) for o in outs], {"cse": True})
 
 
+def braking_plan(v0: float, target_speed: float, a_total: float, spec: ModelSpec) -> np.ndarray:
+    """(T,): the corrections u that make the ego's total acceleration `a_total` at the start of
+    every policy step, from speed `v0`.
+
+    The roll-out's own speed update (build_step, build_sensitivity): the speed controller's
+    output KP_A·(target − v) plus u, held over the policy step while v moves, v never below 0.
+    """
+    u = np.empty(spec.horizon)
+    v = v0
+    for j in range(spec.horizon):
+        u[j] = a_total - KP_A * (target_speed - v)
+        for _ in range(spec.steps_per_action):
+            v = max(v + (KP_A * (target_speed - v) + u[j]) * spec.dt, 0.0)
+    return u
+
+
 @dataclass(frozen=True)
 class Functions:
     rollout: ca.Function  # (z0, p, u) -> traj, gaps, dy, a_ego, terminal, dy_target

@@ -501,10 +501,6 @@ class Predictor:
         p = np.array([snap.ego_targets[a][:len(EGO_PARAMS)] for a in actions]).T
         return snap.z0[:4, None], p, u  # the state broadcasts to every column
 
-    def ego_accelerations(self, snap: Snapshot, actions: list[int], corrections: np.ndarray) -> np.ndarray:
-        """The ego's accelerations per simulation step, (M, len(actions)): its own roll-out, the same as `predict`'s."""
-        return mapped(self.fns, "sensitivity", len(actions))(*self._ego_inputs(snap, actions, corrections))[1]
-
     def add_jacobians(self, snap: Snapshot, preds: list[Prediction], actions: list[int],
                       corrections: np.ndarray) -> None:
         """Give predictions made without `jacobians` their Jacobians (the same as `predict` would)."""

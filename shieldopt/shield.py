@@ -28,7 +28,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction
+from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
@@ -301,7 +301,7 @@ class Shield:
         results += [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in others]
         chosen = _best(results, order, s.tie_tolerance, certified_only=True)
         if chosen is None:  # last resort before the fallback: brake throughout
-            self._try_braking(snap, results)
+            self._try_braking(snap, results, order)
             chosen = _best(results, order, s.tie_tolerance, certified_only=True)
         if chosen is None:  # fallback: latest predicted collision, then largest gap
             chosen = _best(results, order, s.tie_tolerance, certified_only=False)
@@ -404,24 +404,27 @@ class Shield:
             t_cap=s.t_cap, slack=a.slack - s.backoff, jac_slack=jac_slack, constrained=a.constrained,
             u_lin=u_lin, fresh=fresh)
 
-    def _try_braking(self, snap, results: list[CandidateResult]) -> None:
+    def _try_braking(self, snap, results: list[CandidateResult], order: list[int]) -> None:
         """Certify, where the SQP did not, the plan that brakes at a_min at the start of every step.
 
         The ε-penalty keeps the QP away from large corrections, but a stopped ego can hold
         still only with u ≈ −KP_A·v_target (about −17 m/s²). The plan is the correction that
-        takes the speed controller's output to a_min, refined on its own roll-out.
+        takes the speed controller's output to a_min (`braking_plan`). Under it the ego's speeds
+        no longer depend on its target speed, so the actions that keep its lane (IDLE, FASTER,
+        SLOWER) drive the same roll-out: only the most preferred of them is tried, as a tie
+        between them would go to it.
         """
         s = self.settings
-        cols = [c for c, r in enumerate(results) if not r.certified and r.same_as is None]
-        if not cols:
+        tried: dict = {}  # (route, lane) -> the candidate tried for it
+        for c in sorted((c for c, r in enumerate(results) if not r.certified and r.same_as is None),
+                        key=lambda c: order.index(results[c].action)):
+            tried.setdefault(snap.ego_targets[results[c].action][1:], c)
+        if not tried:
             return
-        starts = slice(0, None, self.predictor.spec.steps_per_action)
+        cols = list(tried.values())
         actions = [results[c].action for c in cols]
-        u = np.zeros((s.horizon, len(cols)))
-        for _ in range(3):  # a fixed point: the controller's output depends on the speeds the plan leads to
-            # The ego's own roll-out is enough here: its controller does not look at the others.
-            a_ego = self.predictor.ego_accelerations(snap, actions, u)
-            u = s.a_min - (a_ego[starts] - u)  # a_ego = controller output + correction
+        spec, v0 = self.predictor.spec, float(snap.z0[3])
+        u = np.array([braking_plan(v0, snap.ego_targets[a][0], s.a_min, spec) for a in actions]).T
         plans = self.predictor.predict(snap, actions, u)
         for j, (c, plan) in enumerate(zip(cols, plans)):
             check = self.assess(plan)

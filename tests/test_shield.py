@@ -10,7 +10,7 @@ import pytest
 
 import shieldopt
 from shieldopt import scenario
-from shieldopt.model import Prediction
+from shieldopt.model import Prediction, braking_plan
 from shieldopt.qp import MarginQP
 from shieldopt.recheck import recheck
 from shieldopt.shield import Shield
@@ -18,7 +18,7 @@ from shieldopt.wrapper import ShieldWrapper
 
 from conftest import move_ego, place
 
-LANE_RIGHT, IDLE, FASTER = 2, 1, 3
+LANE_RIGHT, IDLE, FASTER, SLOWER = 2, 1, 3, 4
 
 
 def slow_leader_state(env):
@@ -163,6 +163,41 @@ def test_a_stopped_ego_is_certified_holding_still(empty_env):
     for _ in range(5):
         shield_env.step(IDLE)
     assert ego.speed == 0.0 and not ego.crashed
+
+
+@pytest.mark.parametrize("v0, target", [(0.0, 20.0), (12.0, 30.0), (25.0, 10.0), (3.0, 25.0)])
+def test_the_braking_plan_brakes_at_a_min_at_every_policy_step_start(empty_env, v0, target):
+    # braking_plan mirrors the roll-out's speed controller; the model's own accelerations must agree.
+    move_ego(empty_env, ("a", "b", 1), 50.0, v0)
+    shield = Shield("optimisation")
+    snap = shield.predictor.snapshot(empty_env)
+    spec = shield.predictor.spec
+    u = braking_plan(v0, target, shield.settings.a_min, spec)
+    snap.ego_targets[IDLE] = (target, *snap.ego_targets[IDLE][1:])
+    pred = shield.predictor.predict(snap, [IDLE], u[:, None])[0]
+    assert np.allclose(pred.a_ego[::spec.steps_per_action], shield.settings.a_min, atol=1e-9)
+
+
+def test_under_the_braking_plan_only_the_most_preferred_lane_keeping_action_is_tried(empty_env):
+    # The stopped-ego state, with a higher target speed so that IDLE, FASTER and SLOWER all differ.
+    ego = move_ego(empty_env, scenario.MERGE_LANE, 73.0, 0.0)
+    ego.speed_index = 2
+    ego.target_speed = ego.index_to_speed(2)
+    place(empty_env, ("b", "c", 1), 73.0, 0.0, enable_lane_change=False, target_speed=0.0)
+    shield = Shield("optimisation")
+    cert = shield.certify_action(empty_env, IDLE, preference=[SLOWER, IDLE, FASTER]).certificate
+    by_action = {c.action: c for c in cert.candidates}
+    # IDLE is proposed, so it comes first in the preference order.
+    assert cert.certified and cert.executed == IDLE and by_action[IDLE].status == "braking plan"
+    assert by_action[FASTER].status != "braking plan" and by_action[SLOWER].status != "braking plan"
+    # Tried on its own, FASTER's braking plan drives the same roll-out, to rounding.
+    snap = shield.predictor.snapshot(empty_env)
+    spec, a_min = shield.predictor.spec, shield.settings.a_min
+    plans = shield.predictor.predict(snap, [IDLE, FASTER], np.array(
+        [braking_plan(0.0, snap.ego_targets[a][0], a_min, spec) for a in (IDLE, FASTER)]).T)
+    assert snap.ego_targets[IDLE][0] != snap.ego_targets[FASTER][0]
+    assert np.allclose(plans[0].traj, plans[1].traj, atol=1e-9)
+    assert shield.assess(plans[1]).margin == pytest.approx(by_action[IDLE].margin, abs=1e-9)
 
 
 def test_nan_in_the_state_gives_the_fallback_not_a_crash(empty_env):
