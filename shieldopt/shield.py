@@ -13,9 +13,13 @@
   from the CasADi model and re-checked on the nonlinear model (a few SQP
   iterations, none more once the QP's optimum falls below d_min). The proposed
   action is kept if certified; else the certified action with the largest
-  margin; else the fallback: the candidate whose
-  predicted collision comes latest (then the largest gap), braking at a_min,
-  uncertified. The shield never raises on a bad state.
+  margin; else the plan that brakes at a_min; else the fallback: the candidate
+  whose predicted collision comes latest (then the largest gap), braking at
+  a_min, uncertified. The shield never raises on a bad state.
+
+Both shields work out each distinct candidate once: an action whose targets
+(speed and lane) equal another's, such as LANE_LEFT on the upper lane, takes
+a copy of that one's result (`CandidateResult.same_as`).
 """
 
 from __future__ import annotations
@@ -268,16 +272,14 @@ class Shield:
         cand.certified = first.collision_free(d_min)
         if cand.certified:
             return cand, [cand]
-        others = [a for a in ACTIONS if a != proposed]
-        twin = _twins(snap, [proposed] + others)
-        fresh = [a for a in others if twin[a] == a]
-        made = {proposed: cand}
-        for a, pred in zip(fresh, self.predictor.predict(snap, fresh)):
-            assessment = self.assess(pred)
-            c = self._candidate(a, assessment, "heuristic")
-            c.certified = assessment.collision_free(d_min)
-            made[a] = c
-        results = [cand] + [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in others]
+        def judge(actions):
+            for a, pred in zip(actions, self.predictor.predict(snap, actions)):
+                assessment = self.assess(pred)
+                c = self._candidate(a, assessment, "heuristic")
+                c.certified = assessment.collision_free(d_min)
+                yield c
+
+        results = [cand] + _each_distinct(snap, cand, [a for a in ACTIONS if a != proposed], judge)
         return _best(results, order, self.settings.tie_tolerance, certified_only=False), results
 
     # ----------------------------------------------------------- optimisation
@@ -293,12 +295,8 @@ class Shield:
         results = self._solve(snap, [proposed], nominal, [first])
         if results[0].certified:
             return results[0], results
-        # An action whose targets (speed and lane) equal another's, say LANE_LEFT on the upper lane,
-        # has the same roll-outs and QPs: it takes a copy of that one's result.
-        others = [a for a in ACTIONS if a != proposed]
-        twin = _twins(snap, [proposed] + others)
-        made = {r.action: r for r in results + self._solve(snap, [a for a in others if twin[a] == a])}
-        results += [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in others]
+        results += _each_distinct(snap, results[0], [a for a in ACTIONS if a != proposed],
+                                  lambda actions: self._solve(snap, actions))
         chosen = _best(results, order, s.tie_tolerance, certified_only=True)
         if chosen is None:  # last resort before the fallback: brake throughout
             self._try_braking(snap, results, order)
@@ -367,10 +365,8 @@ class Shield:
                 solved.append((c, qp))
             if not solved:
                 break
-            last = it == s.sqp_iterations - 1
             cols = [c for c, _ in solved]
-            rechecked = self.predictor.predict(snap, [actions[c] for c in cols], u_new[:, cols],
-                                               jacobians=not last)
+            rechecked = self.predictor.predict(snap, [actions[c] for c in cols], u_new[:, cols])
             for (c, qp), pred in zip(solved, rechecked):
                 check = self.assess(pred)
                 r = results[c]
@@ -383,8 +379,12 @@ class Shield:
                 preds[c], current[c] = pred, check
             u_lin = u_new
             live = [c for c in cols if not results[c].certified]  # iterate only where it can still help
-            if not live:
+            if not live or it == s.sqp_iterations - 1:
                 break
+            # The next iteration's Jacobians, for the candidates it is for only.
+            self.predictor.add_jacobians(snap, [preds[c] for c in live], [actions[c] for c in live], u_lin[:, live])
+            for c in live:
+                current[c] = replace(current[c], jac_gaps=gap_jacobians(preds[c], current[c].source))
         return results
 
     def _solve_qp(self, action, p: Prediction, a: _Assessment, a_lo, a_hi, u_lin, fresh: bool):
@@ -483,10 +483,18 @@ def gap_jacobians(pred: Prediction, source: np.ndarray | None) -> np.ndarray:
     return jac
 
 
-def _twins(snap, actions: list[int]) -> dict[int, int]:
-    """For each action, the first of `actions` with the same ego targets: it has the same roll-outs."""
-    first: dict = {}
-    return {a: first.setdefault(snap.ego_targets[a], a) for a in actions}
+def _each_distinct(snap, done: CandidateResult, actions: list[int], work) -> list[CandidateResult]:
+    """The results for `actions`, from `work(distinct actions)` on those whose targets (speed and
+    lane) differ from `done`'s and from each other's: an action with the same targets as another,
+    say LANE_LEFT on the upper lane (IDLE's), has the same roll-outs and QPs, and takes a copy of
+    that one's result."""
+    first = {snap.ego_targets[done.action]: done.action}
+    twin = {a: first.setdefault(snap.ego_targets[a], a) for a in actions}
+    made = {done.action: done}
+    distinct = [a for a in actions if twin[a] == a]
+    if distinct:
+        made.update((r.action, r) for r in work(distinct))
+    return [made[a] if twin[a] == a else made[twin[a]].copied_for(a) for a in actions]
 
 
 def _as_action(action) -> int:
