@@ -69,6 +69,9 @@ GRIDS: dict[str, tuple[list[Run], Budget]] = {
     "table4": (TABLE4, Budget()),
     # Both tables; runs they share (SAC-Discrete, Safe SACD T_n = 7) are trained once.
     "paper": (HEADLINE + TABLE3[len(HEADLINE):] + BASELINES, Budget()),
+    # Safe SACD with the optimisation shield at T_n = 7 alone: the headline row, to re-train after a
+    # change of the shield without the rest of the grid.
+    "safe_sacd": ([r for r in HEADLINE if r.shield == "optimisation"], Budget()),
     # A few hundred steps per stage, for the tests and for trying the runner out.
     "smoke": ([Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0)],
               Budget(easy=300, medium=150, hard=150, eval_episodes=1, test_episodes=2, checkpoint_every=100)),

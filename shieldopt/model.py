@@ -54,6 +54,8 @@ IDM_DELTA = IDMVehicle.DELTA
 VEHICLE_LENGTH = Vehicle.LENGTH
 VEHICLE_WIDTH = Vehicle.WIDTH
 LANE_MARGIN = 1.0  # [m] `on_lane(margin=1)` in neighbour searches
+LATERAL_MARGIN = 0.5  # [m] default of the shield's lateral_margin: gaps count while the boxes are this near in y
+BIG = 1e9  # [m] a distance that stands for none
 NOT_ZERO = 1e-2  # highway_env.utils.not_zero's epsilon
 
 # Route ids: the upper through lane, the lower through lane, the ramp (straight, sine, merge lane).
@@ -146,6 +148,7 @@ class ModelSpec:
     n_neighbours: int  # N
     steps_per_action: int  # simulation steps per policy step
     dt: float  # simulation step [s]
+    lateral_margin: float = LATERAL_MARGIN  # the shield's: how near the obstacle's y-range its gap counts [m]
 
     @property
     def n_steps(self) -> int:
@@ -243,6 +246,49 @@ def _swept_gap(d, v_rel, half_extents, dt):
     """
     closing = ca.if_else(d >= 0, -v_rel, v_rel)
     return ca.fabs(d) - half_extents - ca.fmax(closing, 0.0) * dt
+
+
+def _rectangle_reach_in_band(x, y, psi, half_length, half_width, y_lo, y_hi):
+    """(frontmost x, rearmost x) of a rectangle turned by psi, over its part within y_lo <= y <= y_hi.
+
+    On a convex polygon cut by a band both lie at a corner inside the band or where an edge
+    crosses one of its two lines. (-BIG, BIG) where no part of the rectangle is in the band.
+    `shieldopt.recheck.rectangle_reach_in_band` is the same, written for highway-env's floats.
+    """
+    c, s = ca.cos(psi), ca.sin(psi)
+    corners = [(x + i * half_length * c - j * half_width * s, y + i * half_length * s + j * half_width * c)
+               for i, j in ((1, 1), (1, -1), (-1, -1), (-1, 1))]  # in order round the rectangle
+    candidates = [(cx, ca.logic_and(cy >= y_lo, cy <= y_hi)) for cx, cy in corners]
+    for (px, py), (qx, qy) in zip(corners, corners[1:] + corners[:1]):
+        dy = qy - py
+        crosses_somewhere = ca.fabs(dy) > 1e-9  # an edge along x has its corners for ends
+        safe_dy = ca.if_else(crosses_somewhere, dy, 1.0)
+        for line in (y_lo, y_hi):
+            on_edge = ca.logic_and(crosses_somewhere, (line - py) * (line - qy) <= 0)
+            candidates.append((px + (line - py) / safe_dy * (qx - px), on_edge))
+    front, rear = ca.SX(-BIG), ca.SX(BIG)
+    for cx, valid in candidates:
+        front = ca.if_else(valid, ca.fmax(front, cx), front)
+        rear = ca.if_else(valid, ca.fmin(rear, cx), rear)
+    return front, rear
+
+
+def _obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, margin, dt):
+    """The gap along x between the ego's turned rectangle and the obstacle's box, less one step's closing.
+
+    The axis-aligned box of a turned ego reaches well past its rectangle: turning out of the
+    merge lane from a standstill near its end, the box hits the obstacle where the car clears
+    it. So this gap takes the ego's rectangle as it is, over the part of it within `margin` of
+    the obstacle's y-range (plus the step's y-motion, for highway-env's one-step look-ahead);
+    an ego that is not turned gets the box gap (`_swept_gap`) exactly.
+    """
+    vx, vy = ego_velocity
+    reach = half + margin + ca.fabs(vy) * dt
+    front, rear = _rectangle_reach_in_band(ego[0], ego[1], ego[2], VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2,
+                                           obs_y - reach, obs_y + reach)
+    behind = (obs_x - half) - front - ca.fmax(vx, 0.0) * dt
+    ahead = rear - (obs_x + half) - ca.fmax(-vx, 0.0) * dt
+    return ca.if_else(obs_x >= ego[0], behind, ahead)
 
 
 def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_WANTED):
@@ -400,6 +446,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     for x, y, (vx, vy), (ex, ey) in objects:
         row_gap.append(_swept_gap(x - ego[0], vx - ego_velocity[0], ex_e + ex, dt))
         row_clear.append(_swept_gap(y - ego[1], vy - ego_velocity[1], ey_e + ey, dt))
+    # The obstacle's gap takes the ego's own rectangle (its lateral clearance stays the boxes').
+    row_gap[-1] = _obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, spec.lateral_margin, dt)
     s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
     return ca.Function("step" if second_changes else "step_one_change", [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],

@@ -16,7 +16,8 @@ import numpy as np
 from highway_env.road.lane import StraightLane
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH, VEHICLE_WIDTH,
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
+                             VEHICLE_WIDTH,
                              Geometry, ModelSpec, Prediction, attach_sensitivities, functions, heading_to_ego_route,
                              mapped, neighbour_offset, param_size, second_change_columns, slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
@@ -174,13 +175,15 @@ class Predictor:
     """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
 
     def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0,
-                 bound_unmodelled: bool = True) -> None:
-        """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins."""
+                 bound_unmodelled: bool = True, lateral_margin: float = LATERAL_MARGIN) -> None:
+        """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins;
+        `lateral_margin` [m]: the shield's (ModelSpec)."""
         if horizon < 1 or n_neighbours < 0:
             raise ValueError(f"horizon must be >= 1 and n_neighbours >= 0, got {horizon}, {n_neighbours}")
         self.horizon = horizon
         self.n_neighbours = n_neighbours
         self.ego_braking = ego_braking
+        self.lateral_margin = lateral_margin
         self.bound_unmodelled = bound_unmodelled  # whether snapshots bound the unmodelled vehicles
         self._env_key = None
 
@@ -192,7 +195,8 @@ class Predictor:
         if key != self._env_key:
             self.geometry = Geometry.from_network(base.road.network)
             steps = c["simulation_frequency"] // c["policy_frequency"]
-            self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"])
+            self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"],
+                                  self.lateral_margin)
             self.fns = functions(self.spec, self.geometry)
             self._env_key = key
 

@@ -5,7 +5,8 @@ with the certified acceleration correction at each policy step) is simulated
 by highway-env's `act`/`step` of every vehicle, the CasADi model playing no
 part. The smallest gap to any vehicle or object that overlaps the ego
 laterally (the model's definition: axis-aligned boxes, less one step's closing,
-see `clearances`) is compared with the certificate's claimed margin. Collision
+see `clearances`; to the obstacle, from the ego's own turned rectangle, see
+`obstacle_gap`) is compared with the certificate's claimed margin. Collision
 handling is left out of the copy (a collision shows as a negative gap).
 
 Tolerances: the claim counts a gap while |Δy| < vehicle width + lateral margin.
@@ -67,13 +68,19 @@ def simulate_plan(env, action: int, correction=None, horizon: int = 1, braking=N
             yield k * per + s + 1, road, ego
 
 
-def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None) -> np.ndarray:
-    """Per simulation step, the smallest gap to an overlapping object, under highway-env's models."""
+def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: float, braking=None,
+                  band_margin: float | None = None) -> np.ndarray:
+    """Per simulation step, the smallest gap to an overlapping object, under highway-env's models.
+
+    `band_margin` (default `lateral_margin`): the obstacle gap's band (`obstacle_gap`).
+    """
     dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    band = lateral_margin if band_margin is None else band_margin
     gaps = []
     for _, road, ego in simulate_plan(env, action, correction, horizon, braking):
-        others = [v for v in road.vehicles if v is not ego] + list(road.objects)
-        gaps.append(min((overlap_gap(ego, o, lateral_margin, dt) for o in others), default=np.inf))
+        others = [v for v in road.vehicles if v is not ego]
+        gaps.append(min([overlap_gap(ego, o, lateral_margin, dt) for o in others]
+                        + [overlap_gap(ego, o, lateral_margin, dt, band) for o in road.objects], default=np.inf))
     return np.array(gaps)
 
 
@@ -95,10 +102,42 @@ def clearances(ego, o, dt: float) -> tuple[float, float]:
             _swept(o.position[1] - ego.position[1], v_rel[1], ey_e + ey, dt))
 
 
-def overlap_gap(ego, o, lateral_margin: float, dt: float) -> float:
-    """The gap along x if the two overlap laterally (clearance below `lateral_margin`), else inf."""
+def overlap_gap(ego, o, lateral_margin: float, dt: float, band_margin: float | None = None) -> float:
+    """The gap along x if the two overlap laterally (clearance below `lateral_margin`), else inf.
+
+    With `band_margin`, `o` is a static obstacle: its gap is `obstacle_gap`'s.
+    """
     gap, clear = clearances(ego, o, dt)
-    return gap if clear < lateral_margin else np.inf
+    if clear >= lateral_margin:
+        return np.inf
+    return gap if band_margin is None else obstacle_gap(ego, o, band_margin, dt)
+
+
+def rectangle_reach_in_band(x, y, psi, half_length, half_width, y_lo, y_hi) -> tuple[float, float]:
+    """(frontmost x, rearmost x) of the rectangle turned by psi over its part within y_lo <= y <= y_hi,
+    (-inf, inf) if none: the corners inside the band and the points where edges cross its lines."""
+    c, s = np.cos(psi), np.sin(psi)
+    corners = [(x + i * half_length * c - j * half_width * s, y + i * half_length * s + j * half_width * c)
+               for i, j in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+    xs = [cx for cx, cy in corners if y_lo <= cy <= y_hi]
+    for (px, py), (qx, qy) in zip(corners, corners[1:] + corners[:1]):
+        if abs(qy - py) > 1e-9:
+            xs += [px + (line - py) / (qy - py) * (qx - px) for line in (y_lo, y_hi) if (line - py) * (line - qy) <= 0]
+    return (max(xs), min(xs)) if xs else (-np.inf, np.inf)
+
+
+def obstacle_gap(ego, o, band_margin: float, dt: float) -> float:
+    """The model's obstacle gap (`shieldopt.model._obstacle_gap`): along x from the obstacle's box
+    to the ego's own turned rectangle, over the part of it within `band_margin` (plus one step's
+    y-motion) of the box's y-range, less one step's closing."""
+    vx, vy = ego.velocity
+    half_x, half_y = o.LENGTH / 2, o.WIDTH / 2
+    reach = half_y + band_margin + abs(vy) * dt
+    front, rear = rectangle_reach_in_band(*ego.position, ego.heading, ego.LENGTH / 2, ego.WIDTH / 2,
+                                          o.position[1] - reach, o.position[1] + reach)
+    if o.position[0] >= ego.position[0]:
+        return (o.position[0] - half_x) - front - max(vx, 0.0) * dt
+    return rear - (o.position[0] + half_x) - max(-vx, 0.0) * dt
 
 
 def _swept(d: float, v_rel: float, half_extents: float, dt: float) -> float:
@@ -109,7 +148,8 @@ def _swept(d: float, v_rel: float, half_extents: float, dt: float) -> float:
 def recheck(env, certificate: dict, lateral_margin: float, tolerance: float = DEFAULT_TOLERANCE) -> RecheckResult:
     """Re-check one certificate (as in info["shield"]) from the env's current, pre-step state."""
     gaps = simulate_gaps(env, certificate["executed"], certificate["correction"], certificate["horizon"],
-                         lateral_margin - LATERAL_TOLERANCE, braking=certificate.get("braking"))
+                         lateral_margin - LATERAL_TOLERANCE, braking=certificate.get("braking"),
+                         band_margin=lateral_margin)
     k = int(np.argmin(gaps)) if gaps.size else None
     min_gap = float(gaps[k]) if k is not None else np.inf
     claimed = certificate.get("margin")

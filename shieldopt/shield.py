@@ -32,7 +32,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
+from shieldopt.model import LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import MarginQP
 
@@ -47,7 +47,7 @@ class ShieldSettings:
     horizon: int = 7  # T_n [policy steps]
     n_neighbours: int = 5  # N modelled neighbours, the same selection as the observation
     d_min: float = 0.0  # a gap below this is a predicted collision [m]
-    lateral_margin: float = 0.5  # gaps count while |Δy| < vehicle width + this [m]
+    lateral_margin: float = LATERAL_MARGIN  # gaps count while the boxes' lateral clearance < this [m]
     t_cap: float = 30.0  # cap on the optimised minimum gap, keeps the QP bounded [m]
     epsilon: float = 0.05  # weight of (1/2)·||u||² against the minimum gap [m/(m/s²)²]
     a_min: float = -6.0  # lowest total ego acceleration; also the fallback braking [m/s²]
@@ -132,7 +132,8 @@ class Shield:
         self.settings = ShieldSettings.create(horizon=horizon, **settings)
         # The paper's heuristic shield looks at the modelled vehicles alone.
         self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min,
-                                   bound_unmodelled=kind == "optimisation")
+                                   bound_unmodelled=kind == "optimisation",
+                                   lateral_margin=self.settings.lateral_margin)
         self._qps: dict[int, MarginQP] | None = None
         self.steps = 0
 

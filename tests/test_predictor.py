@@ -462,3 +462,63 @@ def test_the_one_change_roll_out_matches_the_full_one_where_no_car_changes_twice
             compared += 1
         env.step(int(rng.integers(5)))
     assert compared > 100
+
+
+def _brute_reach(x, y, psi, a, b, y_lo, y_hi):
+    """Frontmost and rearmost x of a turned rectangle within a band, by dense sampling."""
+    s, t = np.meshgrid(np.linspace(-a, a, 401), np.linspace(-b, b, 161))
+    px = x + s * np.cos(psi) - t * np.sin(psi)
+    py = y + s * np.sin(psi) + t * np.cos(psi)
+    inside = (py >= y_lo) & (py <= y_hi)
+    return (px[inside].max(), px[inside].min()) if inside.any() else (-np.inf, np.inf)
+
+
+def test_the_turned_rectangles_reach_in_a_band_matches_sampling_in_the_model_and_the_recheck():
+    from shieldopt.model import BIG, _rectangle_reach_in_band
+    from shieldopt.recheck import rectangle_reach_in_band
+    sym = ca.SX.sym("q", 7)
+    model = ca.Function("reach", [sym], [ca.vertcat(*_rectangle_reach_in_band(*[sym[k] for k in range(7)]))])
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        pose = (rng.uniform(-5, 5), rng.uniform(-3, 3), rng.uniform(-np.pi, np.pi), 2.5, 1.0)
+        lo = rng.uniform(-4, 3)
+        band = (lo, lo + rng.uniform(0.2, 3.0))
+        front, rear = _brute_reach(*pose, *band)
+        ours = rectangle_reach_in_band(*pose, *band)
+        theirs = np.array(model(np.array(pose + band))).ravel()
+        if np.isfinite(front):
+            # Sampling lands within a grid step of the true extreme.
+            assert ours == pytest.approx((front, rear), abs=0.02) and theirs == pytest.approx((front, rear), abs=0.02)
+        else:
+            assert ours == (-np.inf, np.inf) and tuple(theirs) == (-BIG, BIG)
+
+
+def test_the_obstacle_gap_is_the_box_gap_for_an_ego_that_is_not_turned(empty_env):
+    ego = move_ego(empty_env, scenario.MERGE_LANE, 60.0, 8.0)
+    obstacle = empty_env.unwrapped.road.objects[0]
+    predictor = Predictor(1)
+    (pred,) = predictor.predict(predictor.snapshot(empty_env), [1])
+    bumper = obstacle.position[0] - obstacle.LENGTH / 2 - (pred.traj[0, 0, 1] + ego.LENGTH / 2)
+    closing = pred.traj[0, 3, 1] * predictor.spec.dt
+    assert pred.gaps[-1, 0] == pytest.approx(bumper - closing, abs=1e-9)
+
+
+def test_a_turned_ego_near_the_merge_lane_end_is_not_held_to_its_box_against_the_obstacle(empty_env):
+    # Slow, turned out of the merge lane and halfway across its line, 6 m behind the obstacle: the
+    # box of the turned ego reaches 1.6 m past its rectangle towards the obstacle. The model and the
+    # re-check both take the rectangle.
+    from shieldopt.recheck import clearances, obstacle_gap
+    obstacle = empty_env.unwrapped.road.objects[0]
+    ego = move_ego(empty_env, scenario.MERGE_LANE, 60.0, 3.0)
+    ego.position = np.array([obstacle.position[0] - 6.0, 6.0])
+    ego.heading = -0.6
+    ego.on_state_update()
+    dt = 1 / 15
+    box_gap, clear = clearances(ego, obstacle, dt)
+    own_gap = obstacle_gap(ego, obstacle, 0.5, dt)
+    assert clear < 0 and own_gap > box_gap + 1.0  # overlapping in y, and far less near in x
+    predictor = Predictor(1)
+    (pred,) = predictor.predict(predictor.snapshot(empty_env), [1])
+    ego_box_reach = 2.5 * np.cos(0.6) + 1.0 * np.sin(0.6)
+    box_after_first_step = obstacle.position[0] - 1.0 - (pred.traj[0, 0, 1] + ego_box_reach)
+    assert pred.gaps[-1, 0] > box_after_first_step + 0.5

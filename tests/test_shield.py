@@ -421,3 +421,21 @@ def test_a_fast_lane_change_is_not_held_to_the_unseen_stop_rule(empty_env, speed
     shield = Shield("optimisation")
     shield.predictor.bind(empty_env)
     assert shield.stops_unseen(pred).tolist() == [flagged, False]
+
+
+def test_an_episode_that_stood_at_the_merge_lane_end_now_merges():
+    # Medium, random policy, env seed 3200051 (the seed-3 safety run): with the turned ego's box
+    # against the obstacle, no merge was ever certified from where the ego stopped, and it stood
+    # there until the step limit. With its own rectangle, it merges and finishes.
+    from shieldopt.verify import load_policy
+    policy = load_policy("random")
+    env = ShieldWrapper(shieldopt.make_env("medium"), Shield("optimisation", 7))
+    rng = np.random.default_rng(3200051)
+    obs, _ = env.reset(seed=3200051)
+    for _ in range(200):
+        obs, _, terminated, truncated, info = env.step(policy(env, rng, obs))
+        if terminated or truncated:
+            break
+    assert terminated and not info["crashed"]
+    assert env.unwrapped.vehicle.lane_index not in scenario.RAMP_LANES
+    env.close()
