@@ -47,7 +47,7 @@ def classify(env, shield: Shield, cert: dict) -> dict:
     worst = (np.inf, None, None, None)
     for k, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
         for o in [v for v in road.vehicles if v is not ego] + list(road.objects):
-            g = overlap_gap(ego, o, lateral, dt)
+            g = overlap_gap(ego, o, lateral, dt, band_margin=shield.settings.lateral_margin)
             if g < worst[0]:
                 worst = (g, k, o, ego)
     gap, k, o, ego = worst

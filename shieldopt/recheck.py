@@ -23,6 +23,7 @@ import copy
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.vehicle.kinematics import Vehicle
 
 from shieldopt import scenario
 
@@ -75,12 +76,10 @@ def simulate_gaps(env, action: int, correction, horizon: int, lateral_margin: fl
     `band_margin` (default `lateral_margin`): the obstacle gap's band (`obstacle_gap`).
     """
     dt = 1.0 / env.unwrapped.config["simulation_frequency"]
-    band = lateral_margin if band_margin is None else band_margin
     gaps = []
     for _, road, ego in simulate_plan(env, action, correction, horizon, braking):
-        others = [v for v in road.vehicles if v is not ego]
-        gaps.append(min([overlap_gap(ego, o, lateral_margin, dt) for o in others]
-                        + [overlap_gap(ego, o, lateral_margin, dt, band) for o in road.objects], default=np.inf))
+        others = [v for v in road.vehicles if v is not ego] + list(road.objects)
+        gaps.append(min((overlap_gap(ego, o, lateral_margin, dt, band_margin) for o in others), default=np.inf))
     return np.array(gaps)
 
 
@@ -105,12 +104,15 @@ def clearances(ego, o, dt: float) -> tuple[float, float]:
 def overlap_gap(ego, o, lateral_margin: float, dt: float, band_margin: float | None = None) -> float:
     """The gap along x if the two overlap laterally (clearance below `lateral_margin`), else inf.
 
-    With `band_margin`, `o` is a static obstacle: its gap is `obstacle_gap`'s.
+    To a static obstacle the gap is `obstacle_gap`'s, over a band of `band_margin` (default
+    `lateral_margin`).
     """
     gap, clear = clearances(ego, o, dt)
     if clear >= lateral_margin:
         return np.inf
-    return gap if band_margin is None else obstacle_gap(ego, o, band_margin, dt)
+    if isinstance(o, Vehicle):
+        return gap
+    return obstacle_gap(ego, o, lateral_margin if band_margin is None else band_margin, dt)
 
 
 def rectangle_reach_in_band(x, y, psi, half_length, half_width, y_lo, y_hi) -> tuple[float, float]:
