@@ -273,6 +273,7 @@ class Shield:
         cand.certified = first.collision_free(d_min)
         if cand.certified:
             return cand, [cand]
+
         def judge(actions):
             for a, pred in zip(actions, self.predictor.predict(snap, actions)):
                 assessment = self.assess(pred)
