@@ -19,7 +19,7 @@ import sys
 import numpy as np
 
 import shieldopt
-from shieldopt.recheck import clearances, obstacle_gap, recheck, simulate_plan
+from shieldopt.recheck import clearances, recheck, simulate_plan
 from shieldopt.shield import Shield
 from shieldopt.verify import load_policy
 from shieldopt.wrapper import ShieldWrapper
@@ -47,9 +47,7 @@ def trace(env, shield: Shield, cert: dict) -> None:
         for idx, o in enumerate(list(road.vehicles) + list(road.objects)):
             if idx == ego_i or abs(o.position[0] - ego.position[0]) > 40:
                 continue
-            sim_gap, sim_dy = clearances(ego, o, dt)
-            if o in road.objects:  # the obstacle's gap is from the ego's own rectangle
-                sim_gap = obstacle_gap(ego, o, shield.settings.lateral_margin, dt)
+            sim_gap, sim_dy = clearances(ego, o, dt, shield.settings.lateral_margin)
             orig = (vehicles + list(base.road.objects))[idx]
             j = slot.get(id(orig), len(snap.neighbours) if orig is snap.obstacle else None)
             model = {name: (b.gaps[j, k - 1], b.dy[j, k - 1]) if (b is not None and j is not None) else (None, None)

@@ -439,15 +439,14 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     ex_e, ey_e = _extents(VEHICLE_LENGTH, VEHICLE_WIDTH, ego[2])
     ego_velocity = (ego[3] * ca.cos(ego[2]), ego[3] * ca.sin(ego[2]))
     row_gap, row_clear = [], []
-    objects = [(o[0], o[1], (o[3] * ca.cos(o[2]), o[3] * ca.sin(o[2])), _extents(nb[i]["length"], VEHICLE_WIDTH, o[2]))
-               for i, o in enumerate(new_states[1:])]
+    for i, o in enumerate(new_states[1:]):
+        ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
+        row_gap.append(_swept_gap(o[0] - ego[0], o[3] * ca.cos(o[2]) - ego_velocity[0], ex_e + ex, dt))
+        row_clear.append(_swept_gap(o[1] - ego[1], o[3] * ca.sin(o[2]) - ego_velocity[1], ey_e + ey, dt))
+    # The obstacle (static, a square): its gap from the ego's own rectangle, its clearance the boxes'.
     half = g.obstacle_length / 2
-    objects.append((obs_x, obs_y, (0.0, 0.0), (half, half)))
-    for x, y, (vx, vy), (ex, ey) in objects:
-        row_gap.append(_swept_gap(x - ego[0], vx - ego_velocity[0], ex_e + ex, dt))
-        row_clear.append(_swept_gap(y - ego[1], vy - ego_velocity[1], ey_e + ey, dt))
-    # The obstacle's gap takes the ego's own rectangle (its lateral clearance stays the boxes').
-    row_gap[-1] = _obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, spec.lateral_margin, dt)
+    row_gap.append(_obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, spec.lateral_margin, dt))
+    row_clear.append(_swept_gap(obs_y - ego[1], 0.0 - ego_velocity[1], ey_e + half, dt))
     s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
     return ca.Function("step" if second_changes else "step_one_change", [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],

@@ -17,9 +17,9 @@ from highway_env.road.lane import StraightLane
 
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
-                             VEHICLE_WIDTH,
-                             Geometry, ModelSpec, Prediction, attach_sensitivities, functions, heading_to_ego_route,
-                             mapped, neighbour_offset, param_size, second_change_columns, slot_size, split_rollouts)
+                             VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
+                             heading_to_ego_route, mapped, neighbour_offset, param_size, second_change_columns,
+                             slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV

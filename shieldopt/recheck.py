@@ -88,17 +88,20 @@ def _extents(o) -> tuple[float, float]:
     return o.LENGTH / 2 * c + o.WIDTH / 2 * s, o.LENGTH / 2 * s + o.WIDTH / 2 * c
 
 
-def clearances(ego, o, dt: float) -> tuple[float, float]:
+def clearances(ego, o, dt: float, band_margin: float | None = None) -> tuple[float, float]:
     """Gap along x and lateral clearance between the axis-aligned boxes of the two turned rectangles.
 
     As in the model, each loses what one step of the relative velocity closes of it: highway-env
-    declares a crash when the boxes moved on by one step's displacement would intersect.
+    declares a crash when the boxes moved on by one step's displacement would intersect. With
+    `band_margin`, the gap to a static obstacle is the model's (`obstacle_gap`).
     """
     ex_e, ey_e = _extents(ego)
     ex, ey = _extents(o)
     v_rel = o.velocity - ego.velocity
-    return (_swept(o.position[0] - ego.position[0], v_rel[0], ex_e + ex, dt),
-            _swept(o.position[1] - ego.position[1], v_rel[1], ey_e + ey, dt))
+    clear = _swept(o.position[1] - ego.position[1], v_rel[1], ey_e + ey, dt)
+    if band_margin is not None and not isinstance(o, Vehicle):
+        return obstacle_gap(ego, o, band_margin, dt), clear
+    return _swept(o.position[0] - ego.position[0], v_rel[0], ex_e + ex, dt), clear
 
 
 def overlap_gap(ego, o, lateral_margin: float, dt: float, band_margin: float | None = None) -> float:
@@ -107,12 +110,8 @@ def overlap_gap(ego, o, lateral_margin: float, dt: float, band_margin: float | N
     To a static obstacle the gap is `obstacle_gap`'s, over a band of `band_margin` (default
     `lateral_margin`).
     """
-    gap, clear = clearances(ego, o, dt)
-    if clear >= lateral_margin:
-        return np.inf
-    if isinstance(o, Vehicle):
-        return gap
-    return obstacle_gap(ego, o, lateral_margin if band_margin is None else band_margin, dt)
+    gap, clear = clearances(ego, o, dt, lateral_margin if band_margin is None else band_margin)
+    return gap if clear < lateral_margin else np.inf
 
 
 def rectangle_reach_in_band(x, y, psi, half_length, half_width, y_lo, y_hi) -> tuple[float, float]:
