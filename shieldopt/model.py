@@ -214,23 +214,49 @@ def _asin_clipped(x):
     return ca.if_else(x >= 1, math.pi / 2, ca.if_else(x <= -1, -math.pi / 2, ca.asin(x)))
 
 
-def _steering(g, x, y, psi, v, route):
+def _wrap_to_pi(angle):
+    """highway-env's `utils.wrap_to_pi`: ((angle + π) mod 2π) − π, with Python's sign rule for mod."""
+    r = ca.fmod(angle + math.pi, 2 * math.pi)
+    return ca.if_else(r < 0, r + 2 * math.pi, r) - math.pi
+
+
+def _steering_tan(g, x, y, psi, v, route):
+    """tan of the steering angle that `ControlledVehicle.steering_control` commands.
+
+    highway-env goes slip = asin(clip(z)), δ = clip(atan(2·tan(slip)), ±δ_max), and the
+    bicycle model then takes tan δ. The same value without the round trip through angles:
+    tan δ = clip(2z/√(1 − z²), ±tan δ_max), as atan is monotone; |z| ≥ 1 is a full slip,
+    which saturates. Trigonometric functions are most of the compiled roll-out's time.
+    """
     lat, lane_heading = _steer_reference(g, x, y, v, route)
     heading_cmd = _asin_clipped(-KP_LATERAL * lat / _not_zero(v))
     heading_ref = lane_heading + _clip(heading_cmd, -math.pi / 4, math.pi / 4)
-    err = heading_ref - psi
-    rate_cmd = KP_HEADING * ca.atan2(ca.sin(err), ca.cos(err))
-    slip = _asin_clipped(VEHICLE_LENGTH / 2 / _not_zero(v) * rate_cmd)
-    return _clip(ca.atan(2 * ca.tan(slip)), -MAX_STEERING, MAX_STEERING)
+    rate_cmd = KP_HEADING * _wrap_to_pi(heading_ref - psi)
+    z = VEHICLE_LENGTH / 2 / _not_zero(v) * rate_cmd
+    tan_max = math.tan(MAX_STEERING)
+    full_slip = ca.if_else(z >= 0, tan_max, -tan_max)
+    return ca.if_else(ca.fabs(z) < 1, _clip(2 * z / ca.sqrt(1 - z * z), -tan_max, tan_max), full_slip)
 
 
-def _bicycle(state, delta, acc, dt):
+def _bicycle(state, trig, tan_delta, acc, dt):
+    """`Vehicle.step`'s kinematic bicycle model; trig = (cos, sin) of the heading, tan_delta = tan δ.
+
+    With tan β = tan δ / 2: cos β = 1/√(1 + tan²β), sin β = tan β · cos β, and the
+    heading's angle-sum identities give the direction of travel.
+    """
     x, y, psi, v = state
-    beta = ca.atan(0.5 * ca.tan(delta))
-    return (x + v * ca.cos(psi + beta) * dt,
-            y + v * ca.sin(psi + beta) * dt,
-            psi + v * ca.sin(beta) / (VEHICLE_LENGTH / 2) * dt,
+    c, s = trig
+    tan_beta = 0.5 * tan_delta
+    cos_beta = 1 / ca.sqrt(1 + tan_beta * tan_beta)
+    sin_beta = tan_beta * cos_beta
+    return (x + v * (c * cos_beta - s * sin_beta) * dt,
+            y + v * (s * cos_beta + c * sin_beta) * dt,
+            psi + v * sin_beta / (VEHICLE_LENGTH / 2) * dt,
             v + acc * dt)
+
+
+def _trig(psi):
+    return ca.cos(psi), ca.sin(psi)
 
 
 def _extents(length, width, heading):
@@ -304,19 +330,26 @@ def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_W
     return free - ca.if_else(has_leader, braking, 0.0)
 
 
-def _slot_candidate(slot, external_state, neighbours, nb, obstacle, me):
-    """The leader candidate that a slot selects, as (x, y, present, speed along my heading)."""
+def _slot_candidate(slot, external_state, neighbours, trig, ramp_y, nb, obstacle, me_trig):
+    """The leader candidate that a slot selects, as `_leader` takes candidates.
+
+    A slot selects at most one object (a one-hot), so the sums pick that one's values:
+    its speed along my heading, v·cos(ψ − ψ_me), from the headings' cosines and sines, and
+    the ramp's centre y at its x (`ramp_y`, per neighbour; the obstacle's is its fourth entry).
+    """
     n = len(neighbours)
     w, external = slot[:n + 1], slot[n + 1]
     ext_x, ext_v = external_state
-    obs_x, obs_y, obs_present = obstacle
+    obs_x, obs_y, obs_present, obs_ramp_y = obstacle
+    c_me, s_me = me_trig
     x = sum(w[j] * neighbours[j][0] for j in range(n)) + w[n] * obs_x + external * ext_x
     y = sum(w[j] * neighbours[j][1] for j in range(n)) + w[n] * obs_y
-    heading = sum(w[j] * neighbours[j][2] for j in range(n))
-    speed = sum(w[j] * neighbours[j][3] for j in range(n)) + external * ext_v
+    along = (sum(w[j] * neighbours[j][3] * (trig[j][0] * c_me + trig[j][1] * s_me) for j in range(n))
+             + external * ext_v * c_me)  # an unmodelled leader drives along x
     present = sum(w[j] * nb[j]["present"] for j in range(n)) + w[n] * obs_present + external
+    ramp = sum(w[j] * ramp_y[j] for j in range(n)) + w[n] * obs_ramp_y
     # An unmodelled leader stays on the lane where it was found: it is always on the searched route.
-    return x, y, present, speed * ca.cos(heading - me[2]), external
+    return x, y, present, along, external, ramp
 
 
 def _external_step(slot, state, t, g: Geometry, dt: float):
@@ -346,8 +379,8 @@ def _leader(g, me, candidates, route):
     lo, hi = _search_window(g, x, route)
     reach = g.on_lane_reach
     best_d, best_v, found = ca.SX(1e9), ca.SX(0.0), ca.SX(0.0)
-    for cx, cy, present, along, pinned in candidates:
-        on_route = ca.logic_or(ca.fabs(cy - _route_centre_y(g, cx, route)) <= reach, pinned > 0.5)
+    for cx, cy, present, along, pinned, ramp_y in candidates:  # ramp_y: the ramp's centre y at cx
+        on_route = ca.logic_or(ca.fabs(cy - _pick(route, g.upper_y, g.lower_y, ramp_y)) <= reach, pinned > 0.5)
         valid = ca.logic_and(ca.logic_and(present > 0.5, on_route),
                              ca.logic_and(cx >= x, ca.logic_and(cx >= lo, cx < hi)))
         d = cx - x
@@ -382,7 +415,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
         slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
     obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
-    obstacle = (obs_x, obs_y, obs_present)
+    obstacle = (obs_x, obs_y, obs_present, _ramp_centre_y(g, obs_x))
 
     states = [tuple(s_sym[4 * i + k] for k in range(4)) for i in range(n + 1)]
     e0 = 4 * (n + 1)
@@ -391,20 +424,24 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     ego = states[0]
     # Ego: speed controller towards the target speed, plus the shield's correction.
     acc_e = KP_A * (ego_vt - ego[3]) + u_m
-    x, y, psi, v = _bicycle(ego, _steering(g, *ego, ego_route), acc_e, dt)
+    trig = [_trig(st[2]) for st in states]  # each vehicle's heading, once
+    ramp_y = [_ramp_centre_y(g, st[0]) for st in states]  # the ramp's centre y at each vehicle's x
+    x, y, psi, v = _bicycle(ego, trig[0], _steering_tan(g, *ego, ego_route), acc_e, dt)
     new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
     for i in range(n):
         me, q = states[1 + i], nb[i]
         target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
-        ego_along = ego[3] * ca.cos(ego[2] - me[2])  # IDM's `projected` relative speed
-        ego_cand = (ego[0], ego[1], ca.SX(1.0), ego_along, ca.SX(0.0))
-        slot_cands = [_slot_candidate(slot, ext, states[1:], nb, obstacle, me)
+        c_me, s_me = trig[1 + i]
+        # IDM's `projected` relative speeds, v·cos(ψ − ψ_me), by the angle-difference identity.
+        along = [st[3] * (c * c_me + sn * s_me) for st, (c, sn) in zip(states, trig)]
+        ego_cand = (ego[0], ego[1], ca.SX(1.0), along[0], ca.SX(0.0), ramp_y[0])
+        slot_cands = [_slot_candidate(slot, ext, states[1:], trig[1:], ramp_y[1:], nb, obstacle, trig[1 + i])
                       for slot, ext in zip(slots[i], externals[i])]
         # The other modelled vehicles and the obstacle are leader candidates too, found where they
         # are at each step: a car that merges into a lane during the horizon becomes a leader there.
-        others = [(o[0], o[1], nb[j]["present"], o[3] * ca.cos(o[2] - me[2]), ca.SX(0.0))
+        others = [(o[0], o[1], nb[j]["present"], along[1 + j], ca.SX(0.0), ramp_y[1 + j])
                   for j, o in enumerate(states[1:]) if j != i]
-        others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0)))
+        others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0), obstacle[3]))
         v0 = ca.fmin(q["target_speed"], g.speed_limit)
         origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
         acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
@@ -425,9 +462,10 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
         acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
         acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
-        delta = _steering(g, *me, target)
+        tan_delta = _steering_tan(g, *me, target)
         crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
-        x, y, psi, v = _bicycle(me, ca.if_else(crashed, 0.0, delta), ca.if_else(crashed, -me[3], acc), dt)
+        x, y, psi, v = _bicycle(me, trig[1 + i], ca.if_else(crashed, 0.0, tan_delta),
+                                ca.if_else(crashed, -me[3], acc), dt)
         new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
     new_externals = [_external_step(slot, ext, m * dt, g, dt) for i in range(n)
                      for slot, ext in zip(slots[i], externals[i])]
@@ -554,7 +592,7 @@ def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
     xs, accs = [], []
     for m in range(M):
         acc = KP_A * (p[0] - state[3]) + u[m // spec.steps_per_action]
-        x, y, psi, v = _bicycle(state, _steering(g, *state, p[1]), acc, dt)
+        x, y, psi, v = _bicycle(state, _trig(state[2]), _steering_tan(g, *state, p[1]), acc, dt)
         state = (x, y, psi, ca.fmax(v, 0.0))
         xs.append(state[0])
         accs.append(acc)
