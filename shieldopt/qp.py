@@ -143,3 +143,32 @@ class MarginQP:
             status = "solved with non-finite solution"
         return QPResult(status=status, u=x[:T].copy(), t=float(x[T]), iterations=int(info.iter),
                         solve_ms=elapsed_ms)
+
+
+class CompactMarginQP:
+    """A MarginQP over only the objects that some row applies to: one instance per number of objects.
+
+    An object without lateral overlap at any step and without a terminal condition has only
+    switched-off rows, which OSQP still carries through every iteration. Dropping them took a
+    third off OSQP's time on 293 QPs captured from the benchmark's unshielded states (0.110 ms
+    against 0.161 in the mean, the same iterations); each instance keeps its sparsity pattern.
+    """
+
+    def __init__(self, horizon: int, n_objects: int, n_steps: int, epsilon: float, settings: dict) -> None:
+        self.instances = {k: MarginQP(horizon, k, n_steps, epsilon, settings) for k in range(1, n_objects + 1)}
+        self._last_kept: tuple | None = None
+
+    def solve(self, gaps, jac_gaps, active, a_lin, jac_a, a_lo, a_hi, t_cap, slack, jac_slack, constrained,
+              u_lin, fresh: bool = True) -> QPResult:
+        """MarginQP.solve on the objects with an active gap row or a terminal condition (at least one)."""
+        kept = np.flatnonzero(active.any(axis=1) | constrained)
+        if kept.size == 0:
+            kept = np.zeros(1, dtype=int)  # its rows are all off: t = t_cap within the bounds
+        key = tuple(kept.tolist())
+        # OSQP's last iterate is a warm start only for the same rows.
+        fresh = fresh or key != self._last_kept
+        self._last_kept = key
+        return self.instances[len(key)].solve(
+            gaps=gaps[kept], jac_gaps=jac_gaps[kept], active=active[kept], a_lin=a_lin, jac_a=jac_a, a_lo=a_lo,
+            a_hi=a_hi, t_cap=t_cap, slack=slack[kept], jac_slack=jac_slack[kept], constrained=constrained[kept],
+            u_lin=u_lin, fresh=fresh)

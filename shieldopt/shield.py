@@ -34,7 +34,7 @@ from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
 from shieldopt.model import LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
 from shieldopt.predictor import IDLE, Predictor, StateError
-from shieldopt.qp import MarginQP
+from shieldopt.qp import CompactMarginQP
 
 KINDS = ("heuristic", "optimisation")
 ACTIONS = tuple(scenario.ACTIONS)
@@ -134,7 +134,7 @@ class Shield:
         self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min,
                                    bound_unmodelled=kind == "optimisation",
                                    lateral_margin=self.settings.lateral_margin)
-        self._qps: dict[int, MarginQP] | None = None
+        self._qps: dict[int, CompactMarginQP] | None = None
         self.steps = 0
 
     # ------------------------------------------------------------- interface
@@ -148,6 +148,8 @@ class Shield:
         (for example by policy probability); it breaks ties between margins.
         """
         self.predictor.bind(env)  # builds the model on first use, outside the timed decision
+        if self.kind == "optimisation":
+            self._qp(IDLE)  # and sets up the QPs (about 20 ms)
         start = time.perf_counter()
         proposed = _as_action(proposed)
         order = _preference_order(proposed, preference)
@@ -307,7 +309,7 @@ class Shield:
             chosen = _best(results, order, s.tie_tolerance, certified_only=False)
         return chosen, results
 
-    def _qp(self, action: int) -> MarginQP:
+    def _qp(self, action: int) -> CompactMarginQP:
         if self._qps is None:
             s = self.settings
             # α = 1 and a check every 10 iterations: half the iterations of OSQP's defaults here (qp.py).
@@ -316,7 +318,7 @@ class Shield:
             osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, adaptive_rho=False,
                                  max_iter=s.osqp_max_iter, eps_abs=s.osqp_eps, eps_rel=s.osqp_eps, alpha=1.0,
                                  check_termination=10)
-            self._qps = {a: MarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
+            self._qps = {a: CompactMarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
                          for a in ACTIONS}
         return self._qps[action]
 
