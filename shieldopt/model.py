@@ -377,18 +377,17 @@ def _leader(g, me, candidates, route):
     """Nearest candidate ahead on `route` within the search window: (distance, speed along me, found)."""
     x = me[0]
     lo, hi = _search_window(g, x, route)
+    ahead_from = ca.fmax(lo, x)  # ahead of me and within the window
     reach = g.on_lane_reach
-    best_d, best_v, found = ca.SX(1e9), ca.SX(0.0), ca.SX(0.0)
+    best_d, best_v = ca.SX(BIG), ca.SX(0.0)
     for cx, cy, present, along, pinned, ramp_y in candidates:  # ramp_y: the ramp's centre y at cx
         on_route = ca.logic_or(ca.fabs(cy - _pick(route, g.upper_y, g.lower_y, ramp_y)) <= reach, pinned > 0.5)
-        valid = ca.logic_and(ca.logic_and(present > 0.5, on_route),
-                             ca.logic_and(cx >= x, ca.logic_and(cx >= lo, cx < hi)))
+        valid = ca.logic_and(ca.logic_and(present > 0.5, on_route), ca.logic_and(cx >= ahead_from, cx < hi))
         d = cx - x
         better = ca.logic_and(valid, d <= best_d)  # ties go to the later object, as in highway-env
         best_v = ca.if_else(better, along, best_v)
         best_d = ca.if_else(better, d, best_d)
-        found = ca.if_else(better, 1.0, found)
-    return best_d, best_v, found > 0.5
+    return best_d, best_v, best_d < BIG  # every distance on the road is far below BIG
 
 
 def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.Function:

@@ -13,14 +13,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from highway_env.road.lane import StraightLane
 
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
                              heading_to_ego_route, mapped, neighbour_offset, param_size, second_change_columns,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import (RoadArrays, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
+from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
                                 possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
@@ -108,7 +107,7 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
         lane = network.next_lane(lane, route=None, position=ego.position)
     _from, _to, _id = lane
     n_lanes = len(network.graph[_from][_to])
-    index = int(ego.speed_to_index(ego.speed))
+    index = speed_index(ego)
     speed = float(ego.target_speed)
     targets = {}
     for action in scenario.ACTIONS:
@@ -124,6 +123,16 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
     return targets
 
 
+def speed_index(ego) -> int:
+    """`MDPVehicle.speed_to_index(ego.speed)` in plain floats (numpy's scalars cost more than the
+    sum): the nearest of the evenly spaced target speeds, half-way rounding to even as np.round."""
+    speeds = ego.target_speeds
+    if len(speeds) < 2:
+        return 0
+    x = (float(ego.speed) - float(speeds[0])) / (float(speeds[-1]) - float(speeds[0]))
+    return min(max(round(x * (len(speeds) - 1)), 0), len(speeds) - 1)
+
+
 def _standstill_off(v, lane_index) -> float:
     """IDM's standstill distance for v while it changes lanes off `lane_index` (MergeHDV's is shorter off the merge lane)."""
     return v.standstill_changing_off(lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
@@ -132,15 +141,6 @@ def _standstill_off(v, lane_index) -> float:
 def _lanes_beside(lanes: set[int]) -> set[int]:
     """The lane numbers `lanes` and the ones next to them."""
     return {k for lane in lanes for k in (lane - 1, lane, lane + 1)}
-
-
-def _longitudinal(lane):
-    """`lambda position: lane.local_coordinates(position)[0]`, in plain floats for a straight or
-    sine lane (whose longitudinal coordinate is the straight one's): a tenth of the time."""
-    if not isinstance(lane, StraightLane):
-        return lambda position: lane.local_coordinates(position)[0]
-    (x0, y0), (dx, dy) = lane.start.tolist(), lane.direction.tolist()
-    return lambda position: (position[0] - x0) * dx + (position[1] - y0) * dy
 
 
 def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
@@ -198,6 +198,7 @@ class Predictor:
             self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"],
                                   self.lateral_margin)
             self.fns = functions(self.spec, self.geometry)
+            self._step_times = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
             self._env_key = key
 
     def snapshot(self, env) -> Snapshot:
@@ -205,14 +206,16 @@ class Predictor:
         base = env.unwrapped
         road, ego, network = base.road, base.vehicle, base.road.network
         n, g, spec = self.n_neighbours, self.geometry, self.spec
+        arrays = RoadArrays.of(road, g)
+        if not arrays.finite():
+            raise StateError("the environment state holds NaN or inf")
+        lane_of = [scenario.lane_number(v.lane_index) for v in road.vehicles]  # vehicles come first in arrays
         ego_targets = {action: (speed, Geometry.route_of(lane), tuple(lane))
                        for action, (speed, lane) in ego_targets_of(ego, network).items()}
-        neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()})
-        obstacle = road.objects[0] if road.objects else None
-        arrays = RoadArrays.of(road, g)
-        if not all(np.all(np.isfinite(a)) for a in (arrays.x, arrays.y, arrays.heading, arrays.speed)):
-            raise StateError("the environment state holds NaN or inf")
         ego_i = arrays.index(ego)
+        neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()},
+                                            arrays, lane_of)
+        obstacle = road.objects[0] if road.objects else None
         index_of = {id(o): k for k, o in enumerate(arrays.objects)}
         slot_of = {index_of[id(v)]: j for j, v in enumerate(neighbours) if v is not None}
         if obstacle is not None:
@@ -294,7 +297,7 @@ class Predictor:
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route,
-                        self.unmodelled_envelope(base, neighbours, lanes) if self.bound_unmodelled else None,
+                        self.unmodelled_envelope(base, neighbours, lanes, lane_of) if self.bound_unmodelled else None,
                         build_branch)
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
@@ -353,21 +356,25 @@ class Predictor:
             arrays.set_target_speed(ego_i, current)
         return alternatives
 
-    def unmodelled_envelope(self, base, neighbours, lanes: set[int]):
+    def unmodelled_envelope(self, base, neighbours, lanes: set[int], lane_of: list[int] | None = None):
         """Reachable x-intervals and speed bounds of the vehicles on or beside the ego's lanes that are not modelled.
 
         The model predicts N neighbours; a certificate must not claim a gap that
         an unmodelled vehicle could close. Each one is bounded by its hardest
         braking (ACC_MAX, or its speed per second once crashed, as highway-env
         stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
+        `lane_of`, optional: each road vehicle's `scenario.lane_number`, in road order.
         """
         ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
         near_lanes = _lanes_beside(lanes)
-        others = [v for v in base.road.vehicles if v is not ego and id(v) not in modelled
-                  and scenario.lane_number(v.lane_index) in near_lanes]
+        vehicles = base.road.vehicles
+        if lane_of is None:
+            lane_of = [scenario.lane_number(v.lane_index) for v in vehicles]
+        others = [v for v, lane in zip(vehicles, lane_of) if lane in near_lanes and v is not ego
+                  and id(v) not in modelled]
         if not others:
             return None
-        t = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
+        t = self._step_times
         rows = []
         for v in others:
             speed = float(v.speed)
@@ -427,29 +434,31 @@ class Predictor:
         ahead, _ = arrays.neighbours(k, origin)
         return (max(until, 0.0), *_leader_entries(arrays, ahead), _standstill_off(v, v.lane_index), math.cos(course))
 
-    def select_neighbours(self, base, target_lanes: set[int]) -> list:
+    def select_neighbours(self, base, target_lanes: set[int], arrays: RoadArrays | None = None,
+                          lane_of: list[int] | None = None) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.
 
         The observation's rule (the ego's lane and the adjacent ones), extended
         to the lanes that the candidate actions lead to: a merging ego must see
-        the traffic beside the lane it merges into.
+        the traffic beside the lane it merges into. `arrays` and `lane_of`
+        (each road vehicle's `scenario.lane_number`), optional, are the snapshot's.
         """
-        ego, n = base.vehicle, self.n_neighbours
-        lanes = target_lanes | {scenario.lane_number(ego.lane_index)}
-        near_lanes = _lanes_beside(lanes)
-        x_e, y_e = ego.position.tolist()
-        near = []
-        for v in base.road.vehicles:
-            if v is ego:
-                continue
-            x, y = v.position.tolist()
-            if (math.sqrt((x - x_e) ** 2 + (y - y_e) ** 2) < base.PERCEPTION_DISTANCE
-                    and scenario.lane_number(v.lane_index) in near_lanes):
-                near.append(v)
-        along = _longitudinal(ego.lane)  # ordered as by ego.lane_distance_to
-        s_e = along(ego.position)
-        near.sort(key=lambda v: abs(along(v.position) - s_e))
-        near = near[:n]
+        ego, n, vehicles = base.vehicle, self.n_neighbours, base.road.vehicles
+        if arrays is None:
+            arrays = RoadArrays.of(base.road, self.geometry)
+        if lane_of is None:
+            lane_of = [scenario.lane_number(v.lane_index) for v in vehicles]
+        xs, ys = arrays._x, arrays._y  # road vehicles first, in road order
+        ego_k = arrays.index(ego)
+        near_lanes = _lanes_beside(target_lanes | {lane_of[ego_k]})
+        x_e, y_e = xs[ego_k], ys[ego_k]
+        near = [k for k, lane in enumerate(lane_of)
+                if k != ego_k and math.sqrt((xs[k] - x_e) ** 2 + (ys[k] - y_e) ** 2) < base.PERCEPTION_DISTANCE
+                and lane in near_lanes]
+        along = along_lane(ego.lane)  # ordered as by ego.lane_distance_to
+        s_e = along(x_e, y_e)
+        near.sort(key=lambda k: abs(along(xs[k], ys[k]) - s_e))
+        near = [vehicles[k] for k in near[:n]]
         return near + [None] * (n - len(near))
 
     def predict(self, snap: Snapshot, actions: list[int], corrections: np.ndarray | None = None,

@@ -17,6 +17,7 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from highway_env.road.lane import StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -73,6 +74,20 @@ def side_lanes(network, lane_index) -> list:
     return per_network[key]
 
 
+_ALONG: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def along_lane(lane):
+    """`lambda x, y: lane.local_coordinates((x, y))[0]`, kept per lane: in plain floats for a
+    straight or sine lane (whose longitudinal coordinate is the straight one's), a tenth of the time."""
+    if not isinstance(lane, StraightLane):
+        return lambda x, y: float(lane.local_coordinates(np.array([x, y]))[0])
+    if lane not in _ALONG:
+        (x0, y0), (dx, dy) = lane.start.tolist(), lane.direction.tolist()
+        _ALONG[lane] = lambda x, y: (x - x0) * dx + (y - y0) * dy
+    return _ALONG[lane]
+
+
 def _not_zero(v: float) -> float:
     if abs(v) > NOT_ZERO:
         return v
@@ -104,6 +119,10 @@ class RoadArrays:
             target_speed=np.array([getattr(o, "target_speed", 0.0) for o in objects], dtype=float),
             is_vehicle=is_vehicle, geometry=geometry)
 
+    def finite(self) -> bool:
+        """Whether every position, heading and speed is finite."""
+        return bool(np.isfinite(np.stack((self.x, self.y, self.heading, self.speed))).all())
+
     def __post_init__(self) -> None:
         g = self.geometry
         reach = g.on_lane_reach
@@ -134,8 +153,14 @@ class RoadArrays:
         return self._cache[key]
 
     def firings(self, vehicle, dt: float, n_steps: int) -> list[int]:
-        """mobil_firings, kept: a snapshot asks for each car's several times."""
-        return self.kept(("firings", id(vehicle), dt, n_steps), lambda: mobil_firings(vehicle, dt, n_steps))
+        """mobil_firings, kept: a snapshot asks for each car's several times, over several spans
+        (`may_leave` up to a firing); a shorter span's firings are the first of a longer one's."""
+        key = ("firings", id(vehicle), dt)
+        kept = self._cache.get(key)
+        if kept is None or kept[0] < n_steps:
+            kept = self._cache[key] = (n_steps, mobil_firings(vehicle, dt, n_steps))
+        span, fired = kept
+        return fired if span == n_steps else [m for m in fired if m < n_steps]
 
     def first_decision(self, vehicle, network, dt: float, n_steps: int):
         """first_decision on the vehicle's firings, kept: the same for every target speed tried."""
@@ -302,7 +327,7 @@ def segment_switch_steps(vehicle, dt: float) -> range:
     if tuple(vehicle.target_lane_index) != lane_index or not network.graph.get(lane_index[1]):
         return range(0)  # changing lanes, or on the last segment
     lane = network.get_lane(lane_index)
-    s = lane.local_coordinates(vehicle.position)[0]
+    s = along_lane(lane)(*vehicle.position.tolist())
     ds = max(vehicle.speed * dt, 1e-6)
     start = max(0, math.floor((lane.length - vehicle.LENGTH / 2 - s) / ds) + 1)
     return range(start, max(start, math.floor((lane.length - s) / ds) + 1))
@@ -310,7 +335,7 @@ def segment_switch_steps(vehicle, dt: float) -> range:
 
 def steps_to_next_segment(vehicle, dt: float) -> int:
     """Simulation steps until the vehicle reaches the start of its target lane, at constant speed."""
-    s = vehicle.road.network.get_lane(vehicle.target_lane_index).local_coordinates(vehicle.position)[0]
+    s = along_lane(vehicle.road.network.get_lane(vehicle.target_lane_index))(*vehicle.position.tolist())
     if s >= 0:
         return 0
     return int(math.ceil(-s / max(vehicle.speed * dt, 1e-6)))
@@ -344,7 +369,7 @@ def lane_at(vehicle, network, t: float):
     if tuple(vehicle.lane_index) != scenario.RAMP_CONVERGING:
         return vehicle.lane_index, vehicle.position
     lane = network.get_lane(vehicle.lane_index)
-    s = lane.local_coordinates(vehicle.position)[0] + vehicle.speed * t
+    s = along_lane(lane)(*vehicle.position.tolist()) + vehicle.speed * t
     if s < lane.length:
         return vehicle.lane_index, vehicle.position
     return scenario.MERGE_LANE, network.get_lane(scenario.MERGE_LANE).position(s - lane.length, 0.0)

@@ -177,6 +177,7 @@ def test_a_ramp_vehicle_decides_on_the_merge_lane_it_is_about_to_enter(empty_env
     target, step = predicted_target_lane(car, arrays, arrays.index(car), network, dt, 21)
     assert (tuple(target), step) == (("b", "c", 1), 10)
     car.timer = car.LANE_CHANGE_DELAY - 1.5 * dt  # fires at step 2, on the ramp, and next at step 17
+    arrays = RoadArrays.of(env.unwrapped.road, Geometry.from_network(network))  # arrays keep their state's answers
     target, step = predicted_target_lane(car, arrays, arrays.index(car), network, dt, 15)
     assert tuple(target) == scenario.RAMP_CONVERGING and step == 15  # no decision within 15 steps
 
