@@ -19,8 +19,8 @@ from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NE
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
                              heading_to_ego_route, mapped, neighbour_offset, param_size, second_change_columns,
                              slot_size, split_rollouts)
-from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, lane_change_conflict, mobil_weighs,
-                                possible_cut_ins, possible_second_change, predicted_target_lane)
+from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
+                                mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane)
 from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -135,7 +135,7 @@ def speed_index(ego) -> int:
 
 def _standstill_off(v, lane_index) -> float:
     """IDM's standstill distance for v while it changes lanes off `lane_index` (MergeHDV's is shorter off the merge lane)."""
-    return v.standstill_changing_off(lane_index) if isinstance(v, MergeHDV) else IDM_DISTANCE_WANTED
+    return v.standstill_changing_off(lane_index) if is_kind(v, MergeHDV) else IDM_DISTANCE_WANTED
 
 
 def _lanes_beside(lanes: set[int]) -> set[int]:
@@ -383,8 +383,9 @@ class Predictor:
                          math.hypot(v.LENGTH, v.WIDTH) / 2))  # the widest x-extent at any heading
         x0, v0, a_up, a_down, half = np.array(rows).T
         x0, v0, a_up, a_down = x0[:, None], v0[:, None], a_up[:, None], a_down[:, None]
-        lo = x0 + np.where(t < v0 / a_down, v0 * t - 0.5 * a_down * t ** 2, v0 ** 2 / (2 * a_down))
-        hi = x0 + v0 * t + 0.5 * a_up * t ** 2
+        vt, t2 = v0 * t, t ** 2
+        lo = x0 + np.where(t < v0 / a_down, vt - 0.5 * a_down * t2, v0 ** 2 / (2 * a_down))
+        hi = x0 + vt + 0.5 * a_up * t2
         return lo, hi, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None) -> None:

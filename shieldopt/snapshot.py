@@ -136,6 +136,7 @@ class RoadArrays:
         self._vx = (self.speed * np.cos(self.heading)).tolist()  # constant-speed extrapolation
         self._vy = (self.speed * np.sin(self.heading)).tolist()
         self._speed, self._heading = self.speed.tolist(), self.heading.tolist()
+        self._is_vehicle = self.is_vehicle.tolist()
         self._target_speed = self.target_speed.tolist()
         # Positions never change after construction, so the searches keep; IDM accelerations keep
         # with the target speed they were computed for; MOBIL firings with the vehicle.
@@ -177,7 +178,11 @@ class RoadArrays:
 
     def neighbours(self, i: int, route: int, exclude: tuple[int, ...] = ()) -> tuple[int | None, int | None]:
         """Indices of the leader and follower of object i on `route`, as MergeRoad finds them."""
-        return self.kept(("search", i, route, exclude), lambda: self._search(i, route, exclude))
+        key = ("search", i, route, exclude)  # the commonest lookup: kept without kept()'s lambda
+        found = self._cache.get(key)
+        if found is None:
+            found = self._cache[key] = self._search(i, route, exclude)
+        return found
 
     def _search(self, i: int, route: int, exclude: tuple[int, ...]) -> tuple[int | None, int | None]:
         # A plain loop: on a road's 10-30 objects it is several times faster than numpy's masks.
@@ -211,9 +216,13 @@ class RoadArrays:
 
     def merging_onto(self, route: int) -> list[int]:
         """Indices of the vehicles changing lanes onto `route` from another route."""
-        return self.kept(("merging", route), lambda: [
-            k for k, o in enumerate(self.objects) if is_kind(o, ControlledVehicle) and changing_lanes(o)
-            and Geometry.route_of(o.target_lane_index) == route and Geometry.route_of(o.lane_index) != route])
+        key = ("merging", route)
+        found = self._cache.get(key)
+        if found is None:
+            found = self._cache[key] = [
+                k for k, o in enumerate(self.objects) if is_kind(o, ControlledVehicle) and changing_lanes(o)
+                and Geometry.route_of(o.target_lane_index) == route and Geometry.route_of(o.lane_index) != route]
+        return found
 
     def follower_at(self, i: int, route: int, t: float, exclude=()) -> tuple[int | None, float]:
         """i's follower on `route` and its IDM acceleration behind i, with everyone at constant speed for t s.
@@ -223,7 +232,7 @@ class RoadArrays:
         """
         rear, x_i, x_rear = self.kept(("follower", i, route, t, tuple(sorted(exclude))),
                                       lambda: self._follower_at(i, route, t, exclude))
-        if rear is None or not self.is_vehicle[rear]:
+        if rear is None or not self._is_vehicle[rear]:
             return rear, 0.0
         v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
         return rear, self.idm_of(self._speed[rear], self._target_speed[rear], x_i - x_rear, v_front)
@@ -248,7 +257,7 @@ class RoadArrays:
 
     def idm(self, i: int | None, front: int | None) -> float:
         """IDMVehicle.acceleration of object i behind `front` (0 for a missing or static object)."""
-        if i is None or not self.is_vehicle[i]:
+        if i is None or not self._is_vehicle[i]:
             return 0.0
         key = ("idm", i, front, self._target_speed[i])  # only i's own target speed enters
         if key not in self._cache:
