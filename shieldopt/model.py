@@ -491,11 +491,13 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
 
 
 def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
-    """final(z, p) -> (terminal, dy_target, moving, lane_y, ego_lane_y) from the states at the end of the horizon.
+    """final(z, p) -> (terminal, dy_target, moving, lane_y, ego_lane_y, heading_to_ego_route) at the end of the horizon.
 
     moving: (N+1,) 1 for a neighbour that is present and not crashed (a crashed one never
     moves again), 0 for the obstacle; lane_y: (N+1,) the centre y of each neighbour's target
-    lane at its x (the obstacle's own y); ego_lane_y: that of the ego's target route.
+    lane at its x (the obstacle's own y); ego_lane_y: that of the ego's target route;
+    heading_to_ego_route: (N+1,) 1 for a neighbour that starts a lane change onto the ego's
+    target route within the horizon, 0 for the obstacle.
     """
     n = spec.n_neighbours
     z, p = ca.SX.sym("z", 4 * (n + 1)), ca.SX.sym("p", param_size(n))
@@ -503,21 +505,28 @@ def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
     states = [tuple(z[4 * i + k] for k in range(4)) for i in range(n + 1)]
     ego = states[0]
     terminal = [ego[3], ego[0]]
-    dy_target, moving, lane_y = [], [], []
+    dy_target, moving, lane_y, heading = [], [], [], []
     for i, o in enumerate(states[1:]):
         terminal += [o[3], o[0] - ego[0]]
         dy_target.append(o[1] - _route_centre_y(g, o[0], ego_route))
         base = neighbour_offset(n, i)
-        present, crashed = (p[base + NEIGHBOUR_PARAMS.index(k)] for k in ("present", "crashed"))
+        present, crashed, origin, target, switch = (
+            p[base + NEIGHBOUR_PARAMS.index(k)]
+            for k in ("present", "crashed", "origin_route", "target_route", "switch_step"))
         moving.append(ca.if_else(ca.logic_and(present > 0.5, crashed < 0.5), 1.0, 0.0))
-        lane_y.append(_route_centre_y(g, o[0], p[base + NEIGHBOUR_PARAMS.index("target_route")]))
+        lane_y.append(_route_centre_y(g, o[0], target))
+        changes_onto = ca.logic_and(ca.logic_and(ca.eq(target, ego_route), ca.ne(origin, target)),
+                                    ca.logic_and(switch < spec.n_steps, present > 0.5))
+        heading.append(ca.if_else(changes_onto, 1.0, 0.0))
     terminal += [ca.SX(0.0), obs_x - ego[0]]
     dy_target.append(obs_y - _route_centre_y(g, obs_x, ego_route))
     moving.append(ca.SX(0.0))
     lane_y.append(obs_y)
-    outs = [terminal, dy_target, moving, lane_y, [_route_centre_y(g, ego[0], ego_route)]]
-    return ca.Function("final", [z, p], [ca.densify(ca.vertcat(*o)) for o in outs],
-                       ["z", "p"], ["terminal", "dy_target", "moving", "lane_y", "ego_lane_y"], {"cse": True})
+    heading.append(ca.SX(0.0))
+    outs = [terminal, dy_target, moving, lane_y, [_route_centre_y(g, ego[0], ego_route)], heading]
+    return ca.Function("final", [z, p], [ca.densify(ca.vertcat(*o)) for o in outs], ["z", "p"],
+                       ["terminal", "dy_target", "moving", "lane_y", "ego_lane_y", "heading_to_ego_route"],
+                       {"cse": True})
 
 
 def external_indices(n: int) -> list[int]:
@@ -546,7 +555,7 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: 
     lateral clearances between those boxes; a_ego: (M,) ego accelerations applied;
     terminal: final ego speed and x, then each object's final speed and x_j − x_e;
     dy_target: (N+1,) each object's final lateral offset from the ego's target route;
-    moving, lane_y, ego_lane_y: see build_final.
+    moving, lane_y, ego_lane_y, heading_to_ego_route: see build_final.
     """
     n, T, M = spec.n_neighbours, spec.horizon, spec.n_steps
     nz = 4 * (n + 1)
@@ -650,17 +659,6 @@ def _neighbour_rows_index(n: int, name: str) -> np.ndarray:
     return index
 
 
-def heading_to_ego_route(p: np.ndarray, n: int, n_steps: int) -> np.ndarray:
-    """(N+1, K): which neighbours change lanes onto the ego's target route within the horizon, per column of p.
-
-    The last row, the obstacle's, is False.
-    """
-    target, origin = neighbour_rows(p, n, "target_route"), neighbour_rows(p, n, "origin_route")
-    heading = ((target == p[1]) & (origin != target) & (neighbour_rows(p, n, "switch_step") < n_steps)
-               & (neighbour_rows(p, n, "present") > 0.5))
-    return np.vstack([heading, np.zeros((1, p.shape[1]), dtype=bool)])
-
-
 def second_change_columns(p: np.ndarray, n: int) -> np.ndarray:
     """Which columns of p (n_p, K) make some neighbour change lanes twice (first_route != origin_route)."""
     return np.any(neighbour_rows(p, n, "first_route") != neighbour_rows(p, n, "origin_route"), axis=0)
@@ -711,7 +709,7 @@ class Prediction:
     a_ego: np.ndarray  # (M,) ego accelerations [m/s²]
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
-    heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (heading_to_ego_route)
+    heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (build_final)
     moving: np.ndarray | None = None  # (N+1,) present, uncrashed neighbours (build_final)
     lane_y: np.ndarray | None = None  # (N+1,) centre y of each neighbour's target lane at the end (build_final)
     ego_lane_y: float = 0.0  # centre y of the ego's target route at the end
@@ -723,11 +721,12 @@ class Prediction:
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
-    traj, gaps, dy, a_ego, terminal, dy_target, moving, lane_y, ego_lane_y = (np.asarray(o) for o in outs)
+    traj, gaps, dy, a_ego, terminal, dy_target, moving, lane_y, ego_lane_y, heading = (np.asarray(o) for o in outs)
     return [Prediction(traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
                        gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
                        a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c],
-                       moving=moving[:, c] > 0.5, lane_y=lane_y[:, c], ego_lane_y=float(ego_lane_y[0, c]))
+                       moving=moving[:, c] > 0.5, lane_y=lane_y[:, c], ego_lane_y=float(ego_lane_y[0, c]),
+                       heading_to_ego_route=heading[:, c] > 0.5)
             for c in range(k)]
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
-                             heading_to_ego_route, mapped, neighbour_offset, param_size, second_change_columns,
+                             mapped, neighbour_offset, param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
                                 mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane)
@@ -469,7 +469,7 @@ class Predictor:
         With `jacobians`, each prediction also carries the gap and acceleration
         Jacobians with respect to u at that correction.
         """
-        k, t, m = len(actions), self.spec.horizon, self.spec.n_steps
+        k, t = len(actions), self.spec.horizon
         u = np.zeros((t, k)) if corrections is None else np.asarray(corrections, dtype=float).reshape(t, k)
         # The cut-in branches, in the same call, for the candidates that have them (a branch equal
         # to the main roll-out would change nothing).
@@ -483,9 +483,6 @@ class Predictor:
         if owner:
             u = u[:, list(range(k)) + owner]
         preds = self._rollouts(snap.z0, p, u)
-        heading = heading_to_ego_route(p, self.n_neighbours, m)
-        for c, pred in enumerate(preds):
-            pred.heading_to_ego_route = heading[:, c]
         for c, branch in zip(owner, preds[k:]):
             preds[c].branches.append(branch)
         if jacobians:

@@ -175,7 +175,8 @@ class Shield:
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps, jac = pred.gaps, pred.jac_gaps
         slack, constrained = self.terminal_slack(pred, overlap)
-        stops_unseen = self.stops_unseen(pred).any()
+        turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
+        stops_unseen = turned and bool(self.stops_unseen(pred).any())
         source = None
         for i, b in enumerate(pred.branches, start=1):
             b_overlap = b.dy < s.lateral_margin
@@ -189,7 +190,7 @@ class Shield:
                              np.where(b_constrained, b_slack, slack))
             constrained = constrained | b_constrained
             overlap = overlap | b_overlap
-            stops_unseen = stops_unseen or self.stops_unseen(b).any()
+            stops_unseen = stops_unseen or (turned and bool(self.stops_unseen(b).any()))
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
         masked = np.full((gaps.shape[0] + 1, gaps.shape[1]), np.inf)
         np.copyto(masked[:-1], gaps, where=overlap)
@@ -247,12 +248,11 @@ class Shield:
         turned extent; the follower: on its target lane's centre. Not a row of the QP: no
         acceleration correction turns the ego, but other actions can.
         """
+        if not self._ego_reaches_past_its_lane(pred):
+            return np.zeros(pred.gaps.shape[0], dtype=bool)
         _, y_e, psi, v_e = pred.traj[0, :, -1]
         half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
         reach = self.predictor.geometry.on_lane_reach
-        if pred.moving is None or half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin <= reach:
-            # Only a turned ego (about 0.2 rad and more) reaches that far past its centre.
-            return np.zeros(pred.gaps.shape[0], dtype=bool)
         travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
         to_centre = pred.ego_lane_y - y_e
         if travel * to_centre > 0 and abs(travel) > abs(to_centre):
@@ -260,6 +260,14 @@ class Shield:
         offset = np.abs(y_e + travel - pred.lane_y)  # from each follower's lane centre
         in_the_way = offset - half_e - VEHICLE_WIDTH / 2 < self.settings.lateral_margin
         return pred.moving & (pred.terminal[3::2] < 0) & (offset > reach) & in_the_way
+
+    def _ego_reaches_past_its_lane(self, pred: Prediction) -> bool:
+        """Whether the ego ends the roll-out turned so far that it may stop in a follower's way
+        (stops_unseen): only a turned ego (about 0.2 rad and more) reaches that far past its centre."""
+        psi = pred.traj[0, 2, -1]
+        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
+        return (pred.moving is not None
+                and half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin > self.predictor.geometry.on_lane_reach)
 
     def _candidate(self, action, nominal: _Assessment, status: str) -> CandidateResult:
         return CandidateResult(action=action, nominal_margin=nominal.margin, margin=nominal.margin,
