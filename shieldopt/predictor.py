@@ -20,7 +20,8 @@ from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NE
                              mapped, neighbour_offset, param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
-                                mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane)
+                                mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane,
+                                reachable_from)
 from shieldopt.traffic import MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -114,7 +115,7 @@ def ego_targets_of(ego, network) -> dict[int, tuple[float, tuple]]:
         target_lane, target_speed = lane, speed
         if action in (LANE_LEFT, LANE_RIGHT):
             candidate = (_from, _to, min(max(int(_id) + (1 if action == LANE_RIGHT else -1), 0), n_lanes - 1))
-            if network.get_lane(candidate).is_reachable_from(ego.position):
+            if reachable_from(network.get_lane(candidate), *ego.position.tolist()):
                 target_lane = candidate
         if action in (FASTER, SLOWER):
             i = min(max(index + (1 if action == FASTER else -1), 0), ego.target_speeds.size - 1)

@@ -17,7 +17,7 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
-from highway_env.road.lane import StraightLane
+from highway_env.road.lane import SineLane, StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -74,18 +74,37 @@ def side_lanes(network, lane_index) -> list:
     return per_network[key]
 
 
-_ALONG: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_FRAMES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def _frame(lane) -> tuple:
+    """(x0, y0, dx, dy, lateral dx, lateral dy) of a straight or sine lane, kept per lane."""
+    if lane not in _FRAMES:
+        _FRAMES[lane] = (*lane.start.tolist(), *lane.direction.tolist(), *lane.direction_lateral.tolist())
+    return _FRAMES[lane]
 
 
 def along_lane(lane):
-    """`lambda x, y: lane.local_coordinates((x, y))[0]`, kept per lane: in plain floats for a
-    straight or sine lane (whose longitudinal coordinate is the straight one's), a tenth of the time."""
+    """`lambda x, y: lane.local_coordinates((x, y))[0]`: in plain floats for a straight or sine
+    lane (whose longitudinal coordinate is the straight one's), a tenth of the time."""
     if not isinstance(lane, StraightLane):
         return lambda x, y: float(lane.local_coordinates(np.array([x, y]))[0])
-    if lane not in _ALONG:
-        (x0, y0), (dx, dy) = lane.start.tolist(), lane.direction.tolist()
-        _ALONG[lane] = lambda x, y: (x - x0) * dx + (y - y0) * dy
-    return _ALONG[lane]
+    x0, y0, dx, dy, _, _ = _frame(lane)
+    return lambda x, y: (x - x0) * dx + (y - y0) * dy
+
+
+def reachable_from(lane, x: float, y: float) -> bool:
+    """`lane.is_reachable_from((x, y))`, in plain floats for a straight or sine lane (of constant width)."""
+    if type(lane) not in (StraightLane, SineLane):
+        return bool(lane.is_reachable_from(np.array([x, y])))
+    if lane.forbidden:
+        return False
+    x0, y0, dx, dy, lx, ly = _frame(lane)
+    longitudinal = (x - x0) * dx + (y - y0) * dy
+    lateral = (x - x0) * lx + (y - y0) * ly
+    if type(lane) is SineLane:
+        lateral -= lane.amplitude * np.sin(lane.pulsation * longitudinal + lane.phase)
+    return bool(abs(lateral) <= 2 * lane.width and 0 <= longitudinal < lane.length + lane.VEHICLE_LENGTH)
 
 
 def _not_zero(v: float) -> float:
@@ -170,8 +189,8 @@ class RoadArrays:
 
     def reachable(self, network, lane_index, position) -> bool:
         """`network.get_lane(lane_index).is_reachable_from(position)`, kept."""
-        return self.kept(("reachable", lane_index, float(position[0]), float(position[1])),
-                         lambda: network.get_lane(lane_index).is_reachable_from(position))
+        x, y = float(position[0]), float(position[1])
+        return self.kept(("reachable", lane_index, x, y), lambda: reachable_from(network.get_lane(lane_index), x, y))
 
     def index(self, obj) -> int:
         return next(k for k, o in enumerate(self.objects) if o is obj)

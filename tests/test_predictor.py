@@ -13,9 +13,10 @@ from shieldopt.compiled import compile_functions
 from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
                              VEHICLE_LENGTH, build_rollout, build_sensitivity, build_step, mapped,
                              second_change_columns, slot_size, split_rollouts)
-from shieldopt.predictor import Predictor, StateError
+from shieldopt.predictor import Predictor, StateError, speed_index
 from shieldopt.recheck import simulate_plan
-from shieldopt.snapshot import RoadArrays, mobil_firings, possible_cut_ins, predicted_target_lane
+from shieldopt.snapshot import (RoadArrays, along_lane, mobil_firings, possible_cut_ins, predicted_target_lane,
+                                reachable_from)
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -123,6 +124,26 @@ def test_neighbour_search_and_mobil_match_highway_env():
         if terminated or truncated:
             env.reset()
     assert checked > 500
+
+
+def test_the_plain_float_lane_coordinates_and_speed_index_match_highway_env():
+    env = shieldopt.make_env("hard", seed=4)
+    env.reset()
+    ego, network = env.unwrapped.vehicle, env.unwrapped.road.network
+    rng = np.random.default_rng(4)
+    for lane in network.lanes_list():  # straight and sine lanes
+        for x, y in rng.uniform((-50.0, -10.0), (700.0, 20.0), size=(50, 2)):
+            assert along_lane(lane)(x, y) == lane.local_coordinates(np.array([x, y]))[0]
+            assert reachable_from(lane, x, y) == lane.is_reachable_from(np.array([x, y]))
+            s, _ = lane.local_coordinates(np.array([x, y]))  # and near the ends, where it flips
+            for end in (0.0, lane.length + lane.VEHICLE_LENGTH):
+                ex, ey = lane.position(end + s * 1e-9, 0.0).tolist()
+                assert reachable_from(lane, ex, ey) == lane.is_reachable_from(np.array([ex, ey]))
+    for speed in list(rng.uniform(-5.0, 45.0, size=200)) + [float(s) for s in ego.target_speeds]:
+        ego.speed = speed  # including exact target speeds and the half-way points between them
+        assert speed_index(ego) == int(ego.speed_to_index(ego.speed))
+        ego.speed = speed + 0.5 * (ego.target_speeds[1] - ego.target_speeds[0])
+        assert speed_index(ego) == int(ego.speed_to_index(ego.speed))
 
 
 def assert_predicted_exactly(env, vehicle, horizon: int = 7):
