@@ -163,11 +163,12 @@ def unmodelled_gaps(ego_traj: np.ndarray, envelope, dt: float) -> np.ndarray:
     lo, hi, half, v_lo, v_hi = envelope
     # (K, 1, M) against the vehicles' (n_u, M): every roll-out in one pass.
     x_e, psi, v_e = ego_traj[:, None, 0, 1:], ego_traj[:, None, 2, 1:], ego_traj[:, None, 3, 1:]
-    half_e = VEHICLE_LENGTH / 2 * np.abs(np.cos(psi)) + VEHICLE_WIDTH / 2 * np.abs(np.sin(psi))
+    cos_psi = np.cos(psi)
+    half_e = VEHICLE_LENGTH / 2 * np.abs(cos_psi) + VEHICLE_WIDTH / 2 * np.abs(np.sin(psi))
     # Distance from the ego's x to the interval the vehicle can reach; 0 inside it.
     ahead, behind = lo - x_e, x_e - hi
     reach = np.maximum(np.maximum(ahead, behind), 0.0)
-    vx_e = v_e * np.cos(psi)
+    vx_e = v_e * cos_psi
     closing = np.where(ahead >= behind, vx_e - v_lo, v_hi - vx_e)
     return (reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt).min(axis=1)
 

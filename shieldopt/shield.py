@@ -220,19 +220,23 @@ class Shield:
           A follower already behind on the ego's lane is IDM's business, as on any road.
         """
         s = self.settings
-        v_e = float(pred.terminal[0])
-        v_j = pred.terminal[2::2]
-        dx = pred.terminal[3::2]
-        near = overlap[:, -1] | (np.abs(pred.dy_target) < VEHICLE_WIDTH + s.lateral_margin)
-        if pred.heading_to_ego_route is not None:
-            near |= pred.heading_to_ego_route
-        ahead = dx > 0
-        constrained = near & (ahead | ((dx < 0) & ~overlap[:, 0]))  # the leaders and those followers
+        terminal = pred.terminal.tolist()
+        v_e = terminal[0]
         stop_e = v_e ** 2 / (2 * -s.a_min)
-        v_j2 = v_j ** 2
-        gap_t = pred.gaps[:, -1]
-        slack = np.where(ahead, gap_t - (stop_e - v_j2 / (2 * s.leader_braking)),
-                         gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))
+        near_y = VEHICLE_WIDTH + s.lateral_margin
+        heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
+        # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
+        slack, constrained = [], []
+        for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
+                                                                 overlap[:, 0].tolist(), pred.gaps[:, -1].tolist())):
+            v_j, dx = terminal[2 + 2 * j], terminal[3 + 2 * j]
+            near = at_end or abs(dy_t) < near_y or (heading is not None and heading[j])
+            ahead = dx > 0
+            constrained.append(near and (ahead or (dx < 0 and not at_start)))  # the leaders and those followers
+            v_j2 = v_j * v_j
+            slack.append(gap_t - (stop_e - v_j2 / (2 * s.leader_braking)) if ahead
+                         else gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))
+        slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
         return slack, constrained
 
     def stops_unseen(self, pred: Prediction) -> np.ndarray:
