@@ -730,17 +730,16 @@ def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
             for c in range(k)]
 
 
-def attach_sensitivities(preds: list[Prediction], outs, t: int, columns: list[int] | None = None) -> None:
+def attach_sensitivities(preds: list[Prediction], outs, t: int) -> None:
     """Gap Jacobians from the ego sensitivities: d gap/du = −s·dx_e/du, s the side the object starts on.
 
-    `columns` (default 0, 1, ...) are the columns of `outs` that belong to `preds`.
-    The side is taken at the start, not along the roll-out: where the nominal
+    Column c of `outs` belongs to preds[c]. The side is taken at the start, not along the roll-out: where the nominal
     roll-out drives through an object, the gap must grow by staying behind (or
     ahead of) it, not by going further through. The certified margins come from
     the nonlinear re-check, so this only steers the search.
     """
     jx, ja, jv = (np.asarray(o) for o in outs[3:])
-    for c, p in zip(range(len(preds)) if columns is None else columns, preds):  # column c of `outs`
+    for c, p in enumerate(preds):
         dx_du = jx[:, c * t:(c + 1) * t]  # (M, T)
         signs = np.empty(p.traj.shape[0])  # the neighbours' sides, then the obstacle's
         signs[:-1] = np.sign(p.traj[1:, 0, 0] - p.traj[0, 0, 0])

@@ -520,8 +520,11 @@ class Predictor:
         self.attach_jacobians(preds, *self._ego_inputs(snap, actions, corrections))
 
     def attach_jacobians(self, preds: list[Prediction], z_ego, p_ego, u) -> None:
-        """The ego's sensitivities; a prediction's branch shares them (the neighbours are held on their paths)."""
+        """The ego's sensitivities; a prediction's branches share them: the ego's roll-out is the
+        same in every branch, and so is each object's side of the ego at the start (neighbours
+        held on their paths, attach_sensitivities)."""
         outs = mapped(self.fns, "sensitivity", len(preds))(z_ego, p_ego, u)
         attach_sensitivities(preds, outs, self.spec.horizon)
-        owner = [c for c, pred in enumerate(preds) for _ in pred.branches]
-        attach_sensitivities([b for pred in preds for b in pred.branches], outs, self.spec.horizon, columns=owner)
+        for pred in preds:
+            for b in pred.branches:
+                b.jac_gaps, b.jac_a, b.jac_v_ego = pred.jac_gaps, pred.jac_a, pred.jac_v_ego

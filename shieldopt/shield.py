@@ -110,8 +110,7 @@ class _Assessment:
     constrained: np.ndarray  # the objects the terminal condition applies to
     slack: np.ndarray
     gaps: np.ndarray  # per object and step, the worst over the branches [m]
-    jac_gaps: np.ndarray | None  # their Jacobians with respect to u
-    source: np.ndarray | None  # per object and step, the roll-out each gap is from (0 main, b branch b); None: all main
+    jac_gaps: np.ndarray | None  # their Jacobians with respect to u (the same in every branch)
 
     def collision_free(self, d_min: float) -> bool:
         """No predicted gap below d_min (the heuristic shield's test)."""
@@ -173,18 +172,14 @@ class Shield:
         """
         s = self.settings
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
-        gaps, jac = pred.gaps, pred.jac_gaps
+        gaps = pred.gaps
         slack, constrained = self.terminal_slack(pred, overlap)
         turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
         stops_unseen = turned and bool(self.stops_unseen(pred).any())
-        source = None
-        for i, b in enumerate(pred.branches, start=1):
+        for b in pred.branches:
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
-            source = np.where(use_b, i, 0 if source is None else source)
-            if jac is not None:
-                jac = np.where(use_b[..., None], b.jac_gaps, jac)
             b_slack, b_constrained = self.terminal_slack(b, b_overlap)
             slack = np.where(constrained & b_constrained, np.minimum(slack, b_slack),
                              np.where(b_constrained, b_slack, slack))
@@ -206,7 +201,7 @@ class Shield:
             violations = np.flatnonzero((masked < s.d_min).any(axis=0))
             first = int(violations[0]) + 1 if violations.size else None
         terminal_ok = not stops_unseen and not (constrained & ~(slack >= -1e-6)).any()  # NaN fails
-        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, jac, source)
+        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
@@ -350,7 +345,7 @@ class Shield:
         if assessed is None:
             nominal = [self.assess(p) for p in preds]
         else:  # the same assessments, with the Jacobians just attached
-            nominal = [replace(a, jac_gaps=gap_jacobians(p, a.source)) for p, a in zip(preds, assessed)]
+            nominal = [replace(a, jac_gaps=p.jac_gaps) for p, a in zip(preds, assessed)]
         a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible
         a_hi = [np.maximum(s.a_max, p.a_ego) for p in preds]
         results = []
@@ -400,7 +395,7 @@ class Shield:
             # The next iteration's Jacobians, for the candidates it is for only.
             self.predictor.add_jacobians(snap, [preds[c] for c in live], [actions[c] for c in live], u_lin[:, live])
             for c in live:
-                current[c] = replace(current[c], jac_gaps=gap_jacobians(preds[c], current[c].source))
+                current[c] = replace(current[c], jac_gaps=preds[c].jac_gaps)
         return results
 
     def _solve_qp(self, action, p: Prediction, a: _Assessment, a_lo, a_hi, u_lin, fresh: bool):
@@ -486,17 +481,6 @@ class Shield:
 
     def describe(self) -> dict:
         return {"kind": self.kind, **asdict(self.settings)}
-
-
-def gap_jacobians(pred: Prediction, source: np.ndarray | None) -> np.ndarray:
-    """The gap Jacobians of the roll-outs `source` names, gap by gap (`_Assessment.source`)."""
-    if source is None:
-        return pred.jac_gaps
-    jac = pred.jac_gaps.copy()
-    for i, b in enumerate(pred.branches, start=1):
-        from_b = source == i
-        jac[from_b] = b.jac_gaps[from_b]
-    return jac
 
 
 def _each_distinct(snap, done: CandidateResult, actions: list[int], work) -> list[CandidateResult]:

@@ -326,6 +326,32 @@ def test_an_unmodelled_car_merging_ahead_is_a_leader_of_the_modelled_car_behind_
     assert pred.traj[1, 0, -1] <= simulated.position[0]
 
 
+def test_a_branch_has_its_candidates_ego_roll_out_and_sides_so_shares_its_jacobians():
+    # Predictor.attach_jacobians gives a branch its candidate's gap Jacobians: d gap/du is the
+    # ego's sensitivity times the side each object starts on (attach_sensitivities). That holds
+    # if the branch has the same ego roll-out, the same start and the obstacle on the same side.
+    predictor = Predictor(7)
+    checked = 0
+    for mode, seed in (("hard", 5), ("medium", 6)):
+        env = shieldopt.make_env(mode, seed=seed)
+        env.reset()
+        rng = np.random.default_rng(seed)
+        for _ in range(40):
+            snap = predictor.snapshot(env)
+            corrections = rng.uniform(-3.0, 1.0, size=(7, 5))
+            for pred in predictor.predict(snap, list(range(5)), corrections, jacobians=True):
+                for b in pred.branches:
+                    assert np.array_equal(b.traj[0], pred.traj[0])  # the ego's roll-out
+                    assert np.array_equal(b.traj[:, :, 0], pred.traj[:, :, 0])
+                    assert np.sign(b.terminal[-1]) == np.sign(pred.terminal[-1])
+                    assert b.jac_gaps is pred.jac_gaps and b.jac_a is pred.jac_a
+                    checked += 1
+            _, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+            if terminated or truncated:
+                env.reset()
+    assert checked > 20
+
+
 def test_nan_in_the_state_is_a_clear_error():
     env = shieldopt.make_env("easy", seed=0)
     env.reset()
