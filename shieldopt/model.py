@@ -19,6 +19,10 @@ models term by term:
   decisions that could still go the other way form one alternative branch
   (`Snapshot.cut_in_params`). Like highway-env's `MergeHDV`, they never reverse.
 
+Where highway-env goes through angles (steering, slip, the direction of travel, relative
+headings), the step takes the same quantities by trigonometric identities: the same results to
+about 1e-13, for a third of the trigonometric calls (`_steering_tan`, `_bicycle`).
+
 The roll-out is built once per (geometry, horizon, N) as a `casadi.Function`,
 mapped over the candidate actions, and differentiated with respect to u.
 """
