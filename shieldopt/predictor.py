@@ -215,8 +215,8 @@ class Predictor:
         ego_targets = {action: (speed, Geometry.route_of(lane), tuple(lane))
                        for action, (speed, lane) in ego_targets_of(ego, network).items()}
         ego_i = arrays.index(ego)
-        neighbours = self.select_neighbours(base, {scenario.lane_number(t[2]) for t in ego_targets.values()},
-                                            arrays, lane_of)
+        lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {lane_of[ego_i]}  # now and targeted
+        neighbours = self.select_neighbours(base, lanes, arrays, lane_of, ego_i)
         obstacle = road.objects[0] if road.objects else None
         index_of = {id(o): k for k, o in enumerate(arrays.objects)}
         slot_of = {index_of[id(v)]: j for j, v in enumerate(neighbours) if v is not None}
@@ -297,7 +297,6 @@ class Predictor:
             return b, [j for j, *_ in changes], signature
 
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
-        lanes = {scenario.lane_number(t[2]) for t in ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route,
                         self.unmodelled_envelope(base, neighbours, lanes, lane_of) if self.bound_unmodelled else None,
                         build_branch)
@@ -358,21 +357,18 @@ class Predictor:
             arrays.set_target_speed(ego_i, current)
         return alternatives
 
-    def unmodelled_envelope(self, base, neighbours, lanes: set[int], lane_of: list[int] | None = None):
+    def unmodelled_envelope(self, base, neighbours, lanes: set[int], lane_of: list[int]):
         """Reachable x-intervals and speed bounds of the vehicles on or beside the ego's lanes that are not modelled.
 
         The model predicts N neighbours; a certificate must not claim a gap that
         an unmodelled vehicle could close. Each one is bounded by its hardest
         braking (ACC_MAX, or its speed per second once crashed, as highway-env
         stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
-        `lane_of`, optional: each road vehicle's `scenario.lane_number`, in road order.
+        `lane_of`: each road vehicle's `scenario.lane_number`, in road order.
         """
         ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
         near_lanes = _lanes_beside(lanes)
-        vehicles = base.road.vehicles
-        if lane_of is None:
-            lane_of = [scenario.lane_number(v.lane_index) for v in vehicles]
-        others = [v for v, lane in zip(vehicles, lane_of) if lane in near_lanes and v is not ego
+        others = [v for v, lane in zip(base.road.vehicles, lane_of) if lane in near_lanes and v is not ego
                   and id(v) not in modelled]
         if not others:
             return None
@@ -437,23 +433,18 @@ class Predictor:
         ahead, _ = arrays.neighbours(k, origin)
         return (max(until, 0.0), *_leader_entries(arrays, ahead), _standstill_off(v, v.lane_index), math.cos(course))
 
-    def select_neighbours(self, base, target_lanes: set[int], arrays: RoadArrays | None = None,
-                          lane_of: list[int] | None = None) -> list:
+    def select_neighbours(self, base, lanes: set[int], arrays: RoadArrays, lane_of: list[int], ego_k: int) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.
 
         The observation's rule (the ego's lane and the adjacent ones), extended
         to the lanes that the candidate actions lead to: a merging ego must see
-        the traffic beside the lane it merges into. `arrays` and `lane_of`
-        (each road vehicle's `scenario.lane_number`), optional, are the snapshot's.
+        the traffic beside the lane it merges into. `lanes`: the ego's and its targets';
+        `arrays`, `lane_of` (each road vehicle's `scenario.lane_number`) and the ego's index
+        `ego_k` are the snapshot's.
         """
         ego, n, vehicles = base.vehicle, self.n_neighbours, base.road.vehicles
-        if arrays is None:
-            arrays = RoadArrays.of(base.road, self.geometry)
-        if lane_of is None:
-            lane_of = [scenario.lane_number(v.lane_index) for v in vehicles]
         xs, ys = arrays._x, arrays._y  # road vehicles first, in road order
-        ego_k = arrays.index(ego)
-        near_lanes = _lanes_beside(target_lanes | {lane_of[ego_k]})
+        near_lanes = _lanes_beside(lanes)
         x_e, y_e = xs[ego_k], ys[ego_k]
         near = [k for k, lane in enumerate(lane_of)
                 if k != ego_k and math.sqrt((xs[k] - x_e) ** 2 + (ys[k] - y_e) ** 2) < base.PERCEPTION_DISTANCE

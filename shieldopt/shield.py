@@ -250,7 +250,7 @@ class Shield:
         if not self._ego_reaches_past_its_lane(pred):
             return np.zeros(pred.gaps.shape[0], dtype=bool)
         _, y_e, psi, v_e = pred.traj[0, :, -1]
-        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
+        half_e = _half_extent_y(psi)
         reach = self.predictor.geometry.on_lane_reach
         travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
         to_centre = pred.ego_lane_y - y_e
@@ -264,7 +264,7 @@ class Shield:
         """Whether the ego ends the roll-out turned so far that it may stop in a follower's way
         (stops_unseen): only a turned ego (about 0.2 rad and more) reaches that far past its centre."""
         psi = pred.traj[0, 2, -1]
-        half_e = VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
+        half_e = _half_extent_y(psi)
         return (pred.moving is not None
                 and half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin > self.predictor.geometry.on_lane_reach)
 
@@ -481,6 +481,11 @@ class Shield:
 
     def describe(self) -> dict:
         return {"kind": self.kind, **asdict(self.settings)}
+
+
+def _half_extent_y(psi: float) -> float:
+    """Half the y-extent of the ego's rectangle turned by psi."""
+    return VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
 
 
 def _each_distinct(snap, done: CandidateResult, actions: list[int], work) -> list[CandidateResult]:
