@@ -3,6 +3,7 @@
     python benchmarks/bench_model.py [--states N] [--json] [--out FILE]
 
 On hard-mode states from random actions (as bench_shield.py samples them):
+the trigonometric calls in the C code of one simulation step;
 the median time of one roll-out call with 1 and 10 columns, for the compiled
 model, for the same model in CasADi's virtual machine, and for the compiled
 roll-out without the second-lane-change logic, side by side; the
@@ -15,14 +16,29 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from shieldopt.io import atomic_write_json
 from shieldopt.model import BufferedFunction, build_final, build_rollout, build_step
+
+TRIG = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2")
+
+
+def trig_calls_per_step(spec, geometry) -> int:
+    """Calls of trigonometric functions in the C code of one simulation step (without second changes)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        gen = ca.CodeGenerator("step.c", {"with_header": False})
+        gen.add(build_step(spec, geometry, second_changes=False))
+        source = Path(gen.generate(tmp + os.sep)).read_text()
+    return len(re.findall(r"\b(?:%s)\(" % "|".join(TRIG), source))
 from shieldopt.provenance import provenance
 from shieldopt.shield import Shield
 
@@ -80,7 +96,8 @@ def main(argv=None) -> int:
                 iterations.append(c.iterations)
                 solve_ms.append(c.solve_ms)
     result = {
-        "states": len(states), "rollout": rollout, "snapshot_ms_p50": snapshot_ms,
+        "states": len(states), "rollout": rollout, "trig_calls_per_step": trig_calls_per_step(spec, geometry),
+        "snapshot_ms_p50": snapshot_ms,
         "branch_columns": {str(n): branch_columns.count(n) for n in (0, 1, 2)},
         "osqp": {"candidates_solved": len(iterations),
                  "iterations_p50": float(np.median(iterations)) if iterations else None,

@@ -77,6 +77,16 @@ class ShieldSettings:
             if not ok or (isinstance(value, float) and not math.isfinite(value)):
                 raise ValueError(f"bad value for shield setting {name!r}: {value!r}")
 
+    def osqp_settings(self) -> dict:
+        """OSQP's settings for the margin QPs.
+
+        α = 1 and a check every 10 iterations: half the iterations of OSQP's defaults here (qp.py).
+        A fixed rho: an adapted one carries over to the next solve, so a decision would depend
+        on the ones before it (qp.py).
+        """
+        return dict(verbose=False, warm_starting=True, polishing=True, adaptive_rho=False, max_iter=self.osqp_max_iter,
+                    eps_abs=self.osqp_eps, eps_rel=self.osqp_eps, alpha=1.0, check_termination=10)
+
     @classmethod
     def create(cls, **settings) -> "ShieldSettings":
         known = {f.name: f.type for f in fields(cls)}
@@ -319,13 +329,7 @@ class Shield:
     def _qp(self, action: int) -> CompactMarginQP:
         if self._qps is None:
             s = self.settings
-            # α = 1 and a check every 10 iterations: half the iterations of OSQP's defaults here (qp.py).
-            # A fixed rho: an adapted one carries over to the next solve, so a decision would depend
-            # on the ones before it (qp.py).
-            osqp_settings = dict(verbose=False, warm_starting=True, polishing=True, adaptive_rho=False,
-                                 max_iter=s.osqp_max_iter, eps_abs=s.osqp_eps, eps_rel=s.osqp_eps, alpha=1.0,
-                                 check_termination=10)
-            self._qps = {a: CompactMarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, osqp_settings)
+            self._qps = {a: CompactMarginQP(s.horizon, s.n_neighbours + 1, s.horizon, s.epsilon, s.osqp_settings())
                          for a in ACTIONS}
         return self._qps[action]
 
