@@ -149,9 +149,9 @@ class CompactMarginQP:
     """A MarginQP over only the objects that some row applies to: one instance per number of objects.
 
     An object without lateral overlap at any step and without a terminal condition has only
-    switched-off rows, which OSQP still carries through every iteration. Dropping them took a
-    third off OSQP's time on 293 QPs captured from the benchmark's unshielded states (0.110 ms
-    against 0.161 in the mean, the same iterations); each instance keeps its sparsity pattern.
+    switched-off rows, which OSQP still carries through every iteration. Dropping them took
+    OSQP from 0.153 to 0.111 ms in the mean, with the same iterations (benchmarks/bench_qp.py);
+    each instance keeps its sparsity pattern.
     """
 
     def __init__(self, horizon: int, n_objects: int, n_steps: int, epsilon: float, settings: dict) -> None:
