@@ -64,10 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="shield to run (default: optimisation)")
     verify.add_argument("--horizon", type=_positive_int, default=7, help="prediction horizon T_n (default: 7)")
     verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|idle|random|faster|PATH",
-                        help="the shipped trained Safe SACD agent, a scripted policy, or a checkpoint file "
-                             "(default: safe-sacd)")
-    verify.add_argument("--out", type=Path, default=Path("results/verify"),
-                        help="folder for certificates.jsonl and summary.json (default: results/verify)")
+                        help="the shipped trained Safe SACD agent, a scripted policy, a weights file (.npz) "
+                             "or a training checkpoint (model.pt, needs the agents extra) (default: safe-sacd)")
+    verify.add_argument("--out", type=Path, default=None,
+                        help="folder for certificates.jsonl and summary.json (default: runs/verify, git-ignored)")
     verify.add_argument("--tolerance", type=float, default=0.5,
                         help="a certificate is violated when the re-check falls short of it by more than this [m], "
                              "or 5%% of the margin if larger (default: 0.5)")
@@ -93,20 +93,21 @@ def _verify(args) -> int:
     import json
     import math
 
-    from shieldopt.verify import VerifyConfig, format_table, run
+    from shieldopt.verify import DEFAULT_OUT, VerifyConfig, format_table, run
 
     if not math.isfinite(args.tolerance) or args.tolerance < 0:
         raise ValueError(f"--tolerance must be a non-negative number, got {args.tolerance}")
+    out = args.out or DEFAULT_OUT
     modes = tuple(sorted(MODES, key=["easy", "medium", "hard"].index)) if args.mode == "all" else (args.mode,)
     cfg = VerifyConfig(modes=modes, episodes=args.episodes, seed=args.seed, shield=args.shield,
-                       horizon=args.horizon, policy=args.policy, out=args.out, recheck=not args.no_recheck,
+                       horizon=args.horizon, policy=args.policy, out=out, recheck=not args.no_recheck,
                        tolerance=args.tolerance)
     summary = run(cfg)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         print(format_table(summary))
-        print(f"wrote {args.out / 'certificates.jsonl'} and {args.out / 'summary.json'}")
+        print(f"wrote {out / 'certificates.jsonl'} and {out / 'summary.json'}")
     return 1 if summary["violations"] else 0
 
 

@@ -17,8 +17,9 @@ import numpy as np
 
 from shieldopt import make_env
 from shieldopt.collisions import classify_collision
-from shieldopt.drivers import POLICIES
+from shieldopt.drivers import POLICIES, Policy
 from shieldopt.io import atomic_write_json, publish
+from shieldopt.policy import MLPPolicy
 from shieldopt.provenance import provenance
 from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
 from shieldopt.scenario import MODES
@@ -28,9 +29,12 @@ from shieldopt.wrapper import ShieldWrapper
 
 SHIELDS = ("heuristic", "optimisation", "none")
 BUILTIN_POLICIES = ("idle", "random", "faster")
-# The trained Safe SACD agent shipped with the package (scripts/ship_default_policy.py picks it).
+# The trained Safe SACD agent shipped with the package, as plain weights (scripts/export_policy.py),
+# so that the default run needs neither torch nor the agents package.
 DEFAULT_POLICY = "safe-sacd"
-SHIPPED_POLICIES = {DEFAULT_POLICY: Path(__file__).resolve().parent / "data" / "safe_sacd.pt"}
+SHIPPED_POLICIES = {DEFAULT_POLICY: Path(__file__).resolve().parent / "data" / "safe_sacd.npz"}
+# Local output, git-ignored: a verify run must not dirty the checkout.
+DEFAULT_OUT = Path("runs/verify")
 
 
 @dataclass(frozen=True)
@@ -41,7 +45,7 @@ class VerifyConfig:
     shield: str = "optimisation"
     horizon: int = 7
     policy: str = DEFAULT_POLICY
-    out: Path = Path("results/verify")
+    out: Path = DEFAULT_OUT
     recheck: bool = True
     tolerance: float = DEFAULT_TOLERANCE  # [m]
 
@@ -59,20 +63,27 @@ class VerifyConfig:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
 
 
-def load_policy(spec: str):
-    """A built-in policy by name, or a trained agent's checkpoint by path."""
+def load_policy(spec: str) -> Policy:
+    """A built-in policy by name, the shipped agent, a weights file (.npz) or a training checkpoint.
+
+    A training checkpoint (`model.pt` or `checkpoint.pt` of `agents.train`) is read by the
+    agents package, imported only then: everything else runs without torch.
+    """
     if spec in POLICIES:
         return POLICIES[spec]
     path = SHIPPED_POLICIES.get(spec, Path(spec))
     if spec in SHIPPED_POLICIES and not path.exists():
-        raise ValueError(f"the shipped {spec} checkpoint is missing from the installation: {path}")
+        raise ValueError(f"the shipped {spec} policy is missing from the installation: {path}")
     if not path.exists():
         names = [DEFAULT_POLICY, *BUILTIN_POLICIES]
         raise ValueError(f"unknown policy {spec!r}: not one of {names} and no such file")
+    if path.suffix == ".npz":
+        return MLPPolicy.load(path)  # raises PolicyError (a ValueError) on a bad file
     try:
         from agents.checkpoint import load_policy as load_checkpoint  # noqa: PLC0415
-    except ImportError:
-        raise ValueError(f"cannot load policy checkpoint {spec}: the agents package is not available") from None
+    except ImportError as exc:
+        raise ValueError(f"cannot load the training checkpoint {spec}: it needs the agents extra "
+                         f"(pip install 'shieldopt[agents]'; missing: {exc.name})") from None
     return load_checkpoint(path)  # raises CheckpointError (a ValueError) on a bad file
 
 
@@ -150,6 +161,9 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         obs, _ = env.reset(seed=seed)
         done, steps, info = False, 0, {}
         while not done:
+            if not np.isfinite(obs).all():
+                raise ValueError(f"{mode} episode {episode} (seed {seed}): the observation at step {steps} "
+                                 "has NaN or infinite entries")
             obs, _, terminated, truncated, info = env.step(policy(env, rng, obs))
             speeds.append(info["speed"])
             steps += 1
