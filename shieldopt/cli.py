@@ -41,13 +41,19 @@ def build_parser() -> argparse.ArgumentParser:
         "An optimisation-based safety shield for RL drivers on a highway on-ramp merge."))
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    demo = sub.add_parser("demo", help="render one episode of a built-in driver to a GIF",
-                          description="Render one episode of the built-in rule-based driver "
-                                      "to an animated GIF, headless.")
+    demo = sub.add_parser("demo", help="render one episode of an agent under the shield to a GIF",
+                          description="Render one episode to an animated GIF, headless: by default the shipped "
+                                      "Safe SACD agent under the optimisation shield, with every candidate's "
+                                      "predicted roll-out, the certified margin and the shield's interventions.")
     demo.add_argument("--mode", choices=sorted(MODES), default="hard", help="traffic mode (default: hard)")
     demo.add_argument("--seed", type=_seed, default=0, help="episode seed (default: 0)")
-    demo.add_argument("--out", type=Path, default=Path("results/demo.gif"),
-                      help="output GIF (default: results/demo.gif)")
+    demo.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|rule|idle|random|faster|PATH",
+                      help="the driver: the shipped agent, the rule-based driver, a scripted policy or a "
+                           "weights or checkpoint file (default: safe-sacd)")
+    demo.add_argument("--shield", choices=["heuristic", "optimisation", "none"], default="optimisation",
+                      help="shield to run (default: optimisation)")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo.gif"),
+                      help="output GIF (default: runs/demo.gif, git-ignored)")
     demo.add_argument("--max-steps", type=_positive_int, default=300,
                       help="policy steps before the episode is cut (default: 300)")
     verify = sub.add_parser(
@@ -114,9 +120,12 @@ def _verify(args) -> int:
 def _demo(args) -> int:
     from shieldopt.demo import render_episode
 
-    result = render_episode(args.mode, args.seed, args.out, max_steps=args.max_steps)
+    result = render_episode(args.mode, args.seed, args.out, max_steps=args.max_steps, policy=args.policy,
+                            shield=args.shield)
     outcome = "crashed" if result["crashed"] else "merged and finished" if result["success"] else "truncated"
-    print(f"wrote {result['out']}: {result['frames']} frames, {args.mode} mode, seed {args.seed}, {outcome}")
+    shielded = f", {result['interventions']} of {result['decisions']} decisions changed by the shield" \
+        if args.shield != "none" else ""
+    print(f"wrote {result['out']}: {result['frames']} frames, {args.mode} mode, seed {args.seed}, {outcome}{shielded}")
     return 0
 
 
