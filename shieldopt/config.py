@@ -114,6 +114,8 @@ SETTINGS: dict[str, Setting] = {
                               "a dict of [min, max] for x, y, vx, vy"),
     "fast_observation": Setting(True, "use the pandas-free observation (same values)", _is_bool,
                                 "true or false"),
+    "fast_simulation": Setting(True, "simulate with shieldopt.fastsim's float physics (the same episodes)",
+                               _is_bool, "true or false"),
     "connected_leaders": Setting(True, "IDM sees leaders on the connected lane segment", _is_bool,
                                  "true or false"),
     "retry_stopped_merge": Setting(True, "a ramp HDV stopped at the merge-lane end retries MOBIL, and "

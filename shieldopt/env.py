@@ -15,7 +15,7 @@ from shieldopt import config as cfg
 from shieldopt import scenario
 from shieldopt.observation import FastKinematicObservation
 from shieldopt.road import build_road
-from shieldopt.traffic import MergeEgo, spawn_vehicles
+from shieldopt.traffic import FastMergeEgo, FastMergeHDV, MergeEgo, MergeHDV, spawn_vehicles
 
 HEADWAY_FLOOR = 0.1  # [m] keeps log(d_head / (t_h v)) finite when vehicles touch
 LATERAL_MARGIN = 0.5  # [m] added to the half-widths when deciding that two vehicles overlap laterally
@@ -27,7 +27,8 @@ class MergeActions(DiscreteMetaAction):
 
     @property
     def vehicle_class(self):
-        return functools.partial(MergeEgo, target_speeds=self.target_speeds)
+        ego_class = FastMergeEgo if self.env.config["fast_simulation"] else MergeEgo
+        return functools.partial(ego_class, target_speeds=self.target_speeds)
 
 
 class MergeEnv(AbstractEnv):
@@ -101,14 +102,16 @@ class MergeEnv(AbstractEnv):
 
     def _reset(self) -> None:
         c = self.config
+        fast = c["fast_simulation"]
         self.road = build_road(c["segment_lengths"], c["speed_limit"], self.np_random,
                                connected_leaders=c["connected_leaders"],
-                               record_history=c["show_trajectories"])
+                               record_history=c["show_trajectories"], fast=fast)
         lo, hi = scenario.MODES[c["mode"]]
         self.hdv_count = c["hdv_count"] if c["hdv_count"] is not None else int(self.np_random.integers(lo, hi + 1))
         self.vehicle = spawn_vehicles(self.road, self.action_type.vehicle_class, self.hdv_count,
                                       self.np_random, spacing=c["spawn_spacing"], noise=c["spawn_noise"],
-                                      speed_range=tuple(c["initial_speed_range"]))
+                                      speed_range=tuple(c["initial_speed_range"]),
+                                      hdv_class=FastMergeHDV if fast else MergeHDV)
         for v in self.road.vehicles[1:]:
             v.retry_stopped_merge = c["retry_stopped_merge"]
         self.ego_start_lane = scenario.lane_number(self.vehicle.lane_index)

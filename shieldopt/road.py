@@ -23,31 +23,36 @@ from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, Obstacle
 
 from shieldopt import scenario
+from shieldopt.fastsim import FastRoadMixin, FastRoadNetwork, FastSineLane, FastStraightLane
 
 
-def build_network(segment_lengths, speed_limit: float) -> tuple[RoadNetwork, dict]:
-    """Lanes of the scenario and the successor map between lane segments."""
+def build_network(segment_lengths, speed_limit: float, fast: bool = False) -> tuple[RoadNetwork, dict]:
+    """Lanes of the scenario and the successor map between lane segments.
+
+    `fast` builds the same lanes from `shieldopt.fastsim`'s float-geometry classes.
+    """
+    straight, sine = (FastStraightLane, FastSineLane) if fast else (StraightLane, SineLane)
     before, converging, merge, after = segment_lengths
     x_b, x_c, x_d = before + converging, before + converging + merge, sum(segment_lengths)
     c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
-    net = RoadNetwork()
+    net = FastRoadNetwork() if fast else RoadNetwork()
     for i, y in enumerate((0.0, scenario.LANE_WIDTH)):
         outer = [c, s] if i == 0 else [n, c]
         beside_merge = [c, s] if i == 0 else [n, s]
-        net.add_lane("a", "b", StraightLane([0, y], [x_b, y], line_types=outer, speed_limit=speed_limit))
-        net.add_lane("b", "c", StraightLane([x_b, y], [x_c, y], line_types=beside_merge, speed_limit=speed_limit))
-        net.add_lane("c", "d", StraightLane([x_c, y], [x_d, y], line_types=outer, speed_limit=speed_limit))
+        net.add_lane("a", "b", straight([0, y], [x_b, y], line_types=outer, speed_limit=speed_limit))
+        net.add_lane("b", "c", straight([x_b, y], [x_c, y], line_types=beside_merge, speed_limit=speed_limit))
+        net.add_lane("c", "d", straight([x_c, y], [x_d, y], line_types=outer, speed_limit=speed_limit))
 
     # forbidden=True: no vehicle may change lane *onto* a ramp lane.
     amp = scenario.RAMP_AMPLITUDE
-    ramp = StraightLane([0, scenario.RAMP_Y], [before, scenario.RAMP_Y], line_types=[c, c],
-                        forbidden=True, speed_limit=speed_limit)
-    converge = SineLane(ramp.position(before, -amp), ramp.position(x_b, -amp), amp,
-                        2 * np.pi / (2 * converging), np.pi / 2, line_types=[c, c],
-                        forbidden=True, speed_limit=speed_limit)
+    ramp = straight([0, scenario.RAMP_Y], [before, scenario.RAMP_Y], line_types=[c, c],
+                    forbidden=True, speed_limit=speed_limit)
+    converge = sine(ramp.position(before, -amp), ramp.position(x_b, -amp), amp,
+                    2 * np.pi / (2 * converging), np.pi / 2, line_types=[c, c],
+                    forbidden=True, speed_limit=speed_limit)
     merge_start = converge.position(converging, 0)
-    merge_lane = StraightLane(merge_start, merge_start + [merge, 0], line_types=[n, c],
-                              forbidden=True, speed_limit=speed_limit)
+    merge_lane = straight(merge_start, merge_start + [merge, 0], line_types=[n, c],
+                          forbidden=True, speed_limit=speed_limit)
     net.add_lane("j", "k", ramp)
     net.add_lane("k", "b", converge)
     net.add_lane("b", "c", merge_lane)
@@ -90,13 +95,9 @@ class MergeRoad(Road):
             self._boxes[id(lane)] = box
         return box
 
-    def neighbour_vehicles(self, vehicle, lane_index: LaneIndex = None):
-        """Preceding and following object of `vehicle` along `lane_index` and its neighbours in line."""
-        lane_index = lane_index or vehicle.lane_index
-        if not lane_index:
-            return None, None
+    def searched_lanes(self, lane_index: LaneIndex) -> list[tuple[AbstractLane, float]]:
+        """The lanes a neighbour search along `lane_index` covers, each with its offset in s [m]."""
         lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
         searched: list[tuple[AbstractLane, float]] = [(lane, 0.0)]
         if self.connected_leaders:
             nxt = self.successors.get(tuple(lane_index))
@@ -106,6 +107,15 @@ class MergeRoad(Road):
             if prev is not None:
                 prev_lane = self.network.get_lane(prev)
                 searched.append((prev_lane, -prev_lane.length))
+        return searched
+
+    def neighbour_vehicles(self, vehicle, lane_index: LaneIndex = None):
+        """Preceding and following object of `vehicle` along `lane_index` and its neighbours in line."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        searched = self.searched_lanes(lane_index)
+        s = searched[0][0].local_coordinates(vehicle.position)[0]
         s_front = s_rear = None
         v_front = v_rear = None
         for v in self.vehicles + self.objects:
@@ -153,17 +163,25 @@ class MergeRoad(Road):
             vehicle.step(dt)
         for i, vehicle in enumerate(self.vehicles):
             for other in self.vehicles[i + 1:] + self.objects:
-                was_crashed = (vehicle.crashed, other.crashed)
-                vehicle.handle_collisions(other, dt)
-                if (vehicle.crashed, other.crashed) != was_crashed:
-                    self.collision_pairs.append((vehicle, other))
+                self.collide(vehicle, other, dt)
+
+    def collide(self, vehicle, other, dt: float) -> None:
+        """highway-env's collision handling of one pair, recording the pair if it starts to collide."""
+        was_crashed = (vehicle.crashed, other.crashed)
+        vehicle.handle_collisions(other, dt)
+        if (vehicle.crashed, other.crashed) != was_crashed:
+            self.collision_pairs.append((vehicle, other))
+
+
+class FastMergeRoad(FastRoadMixin, MergeRoad):
+    """`MergeRoad` on the fast simulation path (`shieldopt.fastsim`): the same answers, sooner."""
 
 
 def build_road(segment_lengths, speed_limit: float, np_random, connected_leaders: bool = True,
-               record_history: bool = False) -> MergeRoad:
-    """The scenario's road, with the obstacle that closes the merge lane."""
-    network, successors = build_network(segment_lengths, speed_limit)
-    road = MergeRoad(network, successors, connected_leaders=connected_leaders,
+               record_history: bool = False, fast: bool = False) -> MergeRoad:
+    """The scenario's road, with the obstacle that closes the merge lane (`fast`: the fast simulation path)."""
+    network, successors = build_network(segment_lengths, speed_limit, fast)
+    road = (FastMergeRoad if fast else MergeRoad)(network, successors, connected_leaders=connected_leaders,
                      np_random=np_random, record_history=record_history)
     merge_lane = network.get_lane(scenario.MERGE_LANE)
     road.objects.append(Obstacle(road, merge_lane.position(merge_lane.length, 0)))

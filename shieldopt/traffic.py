@@ -27,6 +27,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 
 from shieldopt import scenario
+from shieldopt.fastsim import FastControlledVehicle, FastIDMVehicle
 
 MERGE_STANDSTILL_DISTANCE = MDPVehicle.LENGTH + 1.0  # [m] centre to centre: a 1 m bumper gap
 
@@ -65,7 +66,9 @@ class MergeHDV(IDMVehicle):
             d = utils.not_zero(self.lane_distance_to(front))
             full = self.desired_gap(self, front)
             short = full - self.DISTANCE_WANTED + self.standstill_changing_off(self.lane_index)
-            origin += self.COMFORT_ACC_MAX * ((full / d) ** 2 - (short / d) ** 2)
+            # r·r, not r ** 2: numpy squares np.float64 by multiplying, so both simulation paths agree
+            full_ratio, short_ratio = full / d, short / d
+            origin += self.COMFORT_ACC_MAX * (full_ratio * full_ratio - short_ratio * short_ratio)
         front, rear = self.road.neighbour_vehicles(self, self.target_lane_index)
         target = self.acceleration(self, front, rear)
         self.action["acceleration"] = float(np.clip(min(origin, target), -self.ACC_MAX, self.ACC_MAX))
@@ -108,6 +111,14 @@ class MergeEgo(MDPVehicle):
             self.speed = 0.0
 
 
+class FastMergeHDV(MergeHDV, FastIDMVehicle):
+    """`MergeHDV` on the fast simulation path: IDM, steering and the kinematic step in floats."""
+
+
+class FastMergeEgo(MergeEgo, FastControlledVehicle):
+    """`MergeEgo` on the fast simulation path: steering and the kinematic step in floats."""
+
+
 HDV_PARAMETERS = {
     name: getattr(IDMVehicle, name)
     for name in ("ACC_MAX", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "DISTANCE_WANTED",
@@ -140,7 +151,7 @@ def spawn_slots(network, spacing: float, first: float = 5.0) -> dict[int, list[t
 
 
 def spawn_vehicles(road, ego_class, n_hdv: int, rng: np.random.Generator, *, spacing: float,
-                   noise: float, speed_range: tuple[float, float]):
+                   noise: float, speed_range: tuple[float, float], hdv_class=MergeHDV):
     """Place the ego on a uniformly random lane and `n_hdv` HDVs on distinct free slots.
 
     Returns the ego vehicle. Raises ValueError if there are fewer slots than vehicles.
@@ -164,5 +175,5 @@ def spawn_vehicles(road, ego_class, n_hdv: int, rng: np.random.Generator, *, spa
     ego = make(ego_class, ego_slot)
     road.vehicles.append(ego)
     for slot in chosen:
-        road.vehicles.append(make(MergeHDV, slot))
+        road.vehicles.append(make(hdv_class, slot))
     return ego
