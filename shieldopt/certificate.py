@@ -3,8 +3,19 @@
 A certified decision claims: under the nominal IDM/MOBIL model, executing the
 chosen action (then IDLE, every target held) with the certified acceleration
 correction keeps every gap to the modelled neighbours and the obstacle at or
-above `margin` over the horizon. `shieldopt.recheck` tests that claim against
-highway-env's own simulation.
+above `margin` over the horizon, and its terminal condition keeps the plan's
+continuation in reach (`shieldopt.plan`). `shieldopt.recheck` tests the claim
+over the horizon against highway-env's own simulation.
+
+`outcome` says how the decision was reached:
+* "certified": a candidate action was certified; `plan` is its plan.
+* "backup": no candidate was, and the optimisation shield executes the last
+  certified plan one (or more) policy steps on, re-verified here: `backup` holds
+  that check, `plan` the shifted plan, `certified` and `margin` its result.
+* "dead_end": neither a candidate nor the remembered plan is certified (`backup`
+  holds the failed check); `dead_end` says why, by cause (Shield._dead_end_cause).
+* "uncertified": no candidate is certified and there is no plan to fall back on
+  (the first decision of an episode, or the heuristic shield, which keeps none).
 """
 
 from __future__ import annotations
@@ -59,6 +70,10 @@ class Certificate:
     candidates: list[CandidateResult]
     solve_ms: float  # wall time of the whole decision [ms]
     reason: str = ""  # why a decision is uncertified, when it is
+    outcome: str = "certified"  # "certified", "backup", "dead_end" or "uncertified" (see the module's doc)
+    plan: dict | None = None  # the plan executed, when certified (shieldopt.plan.Plan.to_dict)
+    backup: CandidateResult | None = None  # the remembered plan re-verified, when no candidate was certified
+    dead_end: dict | None = None  # {"cause", "detail", "object", "vehicle_error"} of a dead end
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -616,15 +616,26 @@ def build_sensitivity(spec: ModelSpec, g: Geometry) -> ca.Function:
 
 def braking_plan(v0: float, target_speed: float, a_total: float, spec: ModelSpec) -> np.ndarray:
     """(T,): the corrections u that make the ego's total acceleration `a_total` at the start of
-    every policy step, from speed `v0`.
+    every policy step, from speed `v0` (`continue_plan` with nothing before the braking)."""
+    return continue_plan(v0, target_speed, (), a_total, spec)
+
+
+def continue_plan(v0: float, target_speed: float, prefix, a_total: float, spec: ModelSpec,
+                  steps: int | None = None) -> np.ndarray:
+    """(steps,), default T: the corrections `prefix` (one per policy step), then those that make the
+    ego's total acceleration `a_total` at the start of every later policy step: a plan and its
+    braking continuation (shieldopt.plan), from speed `v0`.
 
     The roll-out's own speed update (build_step, build_sensitivity): the speed controller's
     output KP_A·(target − v) plus u, held over the policy step while v moves, v never below 0.
+    Within a braking step the controller's output rises as v falls: the total acceleration is
+    a_total + KP_A·(v_start − v), which does not depend on the target speed.
     """
-    u = np.empty(spec.horizon)
+    n = spec.horizon if steps is None else steps
+    u = np.empty(n)
     v = v0
-    for j in range(spec.horizon):
-        u[j] = a_total - KP_A * (target_speed - v)
+    for j in range(n):
+        u[j] = prefix[j] if j < len(prefix) else a_total - KP_A * (target_speed - v)
         for _ in range(spec.steps_per_action):
             v = max(v + (KP_A * (target_speed - v) + u[j]) * spec.dt, 0.0)
     return u

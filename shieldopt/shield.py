@@ -13,9 +13,13 @@
   from the CasADi model and re-checked on the nonlinear model (a few SQP
   iterations, none more once the QP's optimum falls below d_min). The proposed
   action is kept if certified; else the certified action with the largest
-  margin; else the plan that brakes at a_min; else the fallback: the candidate
-  whose predicted collision comes latest (then the largest gap), braking at
-  a_min, uncertified. The shield never raises on a bad state.
+  margin; else the plan that brakes at a_min. A certified decision certifies a
+  whole plan, continuation included (shieldopt.plan), and the shield remembers
+  it. Where no candidate is certified, the remembered plan one step on (the
+  *backup*) is re-verified and, if certified, executed. Else the decision is a
+  dead end, recorded with its cause, and the fallback runs: the candidate whose
+  predicted collision comes latest (then the largest gap), braking at a_min,
+  uncertified. The shield never raises on a bad state.
 
 Both shields work out each distinct candidate once: an action whose targets
 (speed and lane) equal another's, such as LANE_LEFT on the upper lane, takes
@@ -33,11 +37,15 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
 from shieldopt.model import LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
+from shieldopt.plan import Plan, stopping_distance
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import CompactMarginQP
 
 KINDS = ("heuristic", "optimisation")
 ACTIONS = tuple(scenario.ACTIONS)
+# [m] A dead end's vehicle whose position differs from every branch of the plan's prediction by
+# more than this was mispredicted (the model follows highway-env's to about 1e-9 m otherwise).
+PREDICTION_TOLERANCE = 0.05
 
 
 @dataclass(frozen=True)
@@ -145,10 +153,14 @@ class Shield:
                                    lateral_margin=self.settings.lateral_margin)
         self._qps: dict[int, CompactMarginQP] | None = None
         self.steps = 0
+        self._plan: Plan | None = None  # the last certified plan (optimisation shield)
+        self._rollouts: dict[int, Prediction] = {}  # this decision's roll-out of each candidate's result
 
     # ------------------------------------------------------------- interface
     def reset(self) -> None:
+        """A new episode: the step count restarts and the remembered plan is forgotten."""
         self.steps = 0
+        self._plan = None
 
     def certify_action(self, env, proposed, preference=None) -> Decision:
         """Decide what to execute instead of (or as) `proposed`; never raises on a bad state.
@@ -167,12 +179,18 @@ class Shield:
         try:
             snap = self.predictor.snapshot(env)
         except StateError as exc:
-            return self._fallback_without_prediction(step, proposed, str(exc), start)
+            return self._fallback_without_prediction(env, step, proposed, str(exc), start)
         if self.kind == "heuristic":
             chosen, candidates = self._heuristic(snap, proposed, order)
-        else:
-            chosen, candidates = self._optimisation(snap, proposed, order)
-        return self._decide(step, snap.digest, proposed, chosen, candidates, start)
+            return self._decide(step, snap.digest, proposed, chosen, candidates, start)
+        self._rollouts = {}
+        chosen, candidates = self._optimisation(snap, proposed, order)
+        if not chosen.certified:
+            return self._without_candidate(env, step, snap, proposed, chosen, candidates, start)
+        rollout = self._rollouts.get(chosen.action if chosen.same_as is None else chosen.same_as)
+        self._plan = Plan.starting(env, chosen.action, chosen.correction, self.settings.a_min, step, 0,
+                                   snap.neighbours, rollout)
+        return self._decide(step, snap.digest, proposed, chosen, candidates, start, plan=self._plan)
 
     # ------------------------------------------------------------ assessment
     def assess(self, pred: Prediction) -> _Assessment:
@@ -218,16 +236,18 @@ class Shield:
 
         Objects near the ego at the end (still overlapping it laterally, on its target lane, or
         changing lanes onto it: a car that starts its change late in the horizon is not there yet):
-        * a leader (ahead) must leave the ego room to stop behind it:
-          gap_T − (v_e²/2b_e − v_j²/2b_j);
+        * a leader (ahead) must leave the ego room to stop behind it on the plan's continuation:
+          gap_T − (D(v_e) − v_j²/2b_j), D the continuation's stopping distance (plan.stopping_distance);
         * a follower that the ego has moved in front of (behind, and not overlapping at the
-          start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e).
+          start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
+          v_e²/2b_e less than the continuation's travel.
           A follower already behind on the ego's lane is IDM's business, as on any road.
         """
         s = self.settings
         terminal = pred.terminal.tolist()
         v_e = terminal[0]
         stop_e = v_e ** 2 / (2 * -s.a_min)
+        stop_lead = stopping_distance(v_e, s.a_min, self.predictor.spec)[0]
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
@@ -239,7 +259,7 @@ class Shield:
             ahead = dx > 0
             constrained.append(near and (ahead or (dx < 0 and not at_start)))  # the leaders and those followers
             v_j2 = v_j * v_j
-            slack.append(gap_t - (stop_e - v_j2 / (2 * s.leader_braking)) if ahead
+            slack.append(gap_t - (stop_lead - v_j2 / (2 * s.leader_braking)) if ahead
                          else gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))
         slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
         return slack, constrained
@@ -308,6 +328,7 @@ class Shield:
         s = self.settings
         nominal = self.predictor.predict(snap, [proposed])
         first = self.assess(nominal[0])
+        self._rollouts[proposed] = nominal[0]
         if first.certifies(s.d_min):
             cand = self._candidate(proposed, first, "nominal")
             cand.certified = True
@@ -353,10 +374,11 @@ class Shield:
         a_lo = [np.minimum(s.a_min, p.a_ego) for p in preds]  # u = 0 is always admissible
         a_hi = [np.maximum(s.a_max, p.a_ego) for p in preds]
         results = []
-        for a, n in zip(actions, nominal):
+        for a, n, p in zip(actions, nominal, preds):
             r = self._candidate(a, n, "not solved")
             r.certified = n.certifies(s.d_min)
             results.append(r)
+            self._rollouts[a] = p
         current = list(nominal)
         live = list(range(k))
         for it in range(s.sqp_iterations):
@@ -391,6 +413,7 @@ class Shield:
                     r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
                     r.first_violation_step = check.first_violation
                     r.correction = [float(x) for x in qp.u]
+                    self._rollouts[actions[c]] = pred
                 preds[c], current[c] = pred, check
             u_lin = u_new
             live = [c for c in cols if not results[c].certified]  # iterate only where it can still help
@@ -406,10 +429,12 @@ class Shield:
         """One SQP iteration's QP for a candidate, linearised at `u_lin` (see MarginQP)."""
         s = self.settings
         per = self.predictor.spec.steps_per_action
-        # Terminal slack (terminal_slack), the others held on their paths: the ego's final
-        # speed enters with a minus sign for a leader, a plus sign for a follower.
+        # Terminal slack (terminal_slack), the others held on their paths: the ego's stopping
+        # distance enters with a minus sign for a leader, a plus sign for a follower.
         side = np.sign(p.terminal[3::2])[:, None]
-        jac_slack = a.jac_gaps[:, -1, :] - side * (p.terminal[0] / -s.a_min) * p.jac_v_ego[None, :]
+        v_e = float(p.terminal[0])
+        d_stop = np.where(side > 0, stopping_distance(v_e, s.a_min, self.predictor.spec)[1], v_e / -s.a_min)
+        jac_slack = a.jac_gaps[:, -1, :] - side * d_stop * p.jac_v_ego[None, :]
         # The QP sees the gaps at the end of each policy step and the acceleration at its
         # start; the nonlinear re-check covers every simulation step.
         ends, starts = slice(per - 1, None, per), slice(0, None, per)
@@ -449,18 +474,22 @@ class Shield:
                 r.margin, r.terminal_ok, r.binding = check.margin, check.terminal_ok, check.binding
                 r.first_violation_step = None
                 r.correction = [float(x) for x in u[:, j]]
+                self._rollouts[r.action] = plan
         made = {r.action: r for r in results if r.same_as is None}
         for c, r in enumerate(results):
             if r.same_as is not None and made[r.same_as].status == "braking plan":
                 results[c] = made[r.same_as].copied_for(r.action)
 
     # --------------------------------------------------------------- decision
-    def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start) -> Decision:
+    def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start, outcome=None,
+                plan: Plan | None = None, backup: CandidateResult | None = None, dead_end: dict | None = None,
+                reason: str | None = None) -> Decision:
         s = self.settings
         certified = chosen.certified
         braking = None if certified else s.a_min
         correction = chosen.correction[0] if certified and chosen.correction else 0.0
-        reason = "" if certified else "no candidate is certified; braking at a_min"
+        if reason is None:
+            reason = "" if certified else "no candidate is certified; braking at a_min"
         if self.kind == "heuristic":
             braking, correction = None, 0.0  # the paper's shield substitutes actions only
             reason = "" if certified else "no candidate keeps every predicted gap above d_min"
@@ -470,17 +499,119 @@ class Shield:
             intervened=chosen.action != proposed or braking is not None or abs(correction) > 1e-9,
             certified=certified, margin=chosen.margin if certified else None,
             correction=list(chosen.correction) if certified else [0.0] * s.horizon, braking=braking,
-            candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason)
+            candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
+            outcome=outcome or ("certified" if certified else "uncertified"),
+            plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end)
         return Decision(chosen.action, correction, braking, cert)
 
-    def _fallback_without_prediction(self, step, proposed, reason, start) -> Decision:
+    # ------------------------------------------------------------ the backup
+    def _without_candidate(self, env, step, snap, proposed, fallback: CandidateResult, candidates, start) -> Decision:
+        """No candidate is certified: the remembered plan, shifted to now and re-verified, if it is
+        certified (a backup); else a dead end, and the fallback (`fallback`) runs."""
+        s, spec = self.settings, self.predictor.spec
+        plan = self._plan
+        shift = plan.steps_since(env, spec.steps_per_action) if plan is not None else None
+        if shift is None:  # nothing to fall back on: the episode's first decision, or another road
+            self._plan = None
+            return self._decide(step, snap.digest, proposed, fallback, candidates, start,
+                                reason="no candidate is certified and no plan is remembered; braking at a_min")
+        u = plan.corrections_after(shift, float(snap.z0[3]), snap.ego_targets[IDLE][0], spec)
+        (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
+        check = self.assess(pred)
+        idle = next((r for r in candidates if r.action == IDLE), None)
+        backup = CandidateResult(action=IDLE, nominal_margin=idle.nominal_margin if idle else check.margin,
+                                 margin=check.margin, terminal_ok=check.terminal_ok, status="backup",
+                                 binding=check.binding, first_violation_step=check.first_violation,
+                                 correction=[float(x) for x in u], certified=check.certifies(s.d_min))
+        # The shifted plan is remembered either way: re-verified at every use, it costs nothing to keep.
+        self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours, pred)
+        if backup.certified:
+            return self._decide(step, snap.digest, proposed, backup, candidates, start, outcome="backup",
+                                plan=self._plan, backup=backup)
+        cause = self._dead_end_cause(env, snap, plan, shift, pred, check)
+        self._plan.unfollowed()
+        return self._decide(step, snap.digest, proposed, fallback, candidates, start, outcome="dead_end",
+                            backup=backup, dead_end=cause,
+                            reason="no candidate is certified, nor the remembered plan; braking at a_min")
+
+    def _dead_end_cause(self, env, snap, plan: Plan, shift: int, pred: Prediction, check: _Assessment) -> dict:
+        """Why the remembered plan failed: the object it fails on, and whether the plan's prediction of
+        the vehicles was wrong.
+
+        Causes, in this order: "not_followed" (the decisions since the plan started did not all
+        execute it: a dead end's fallback ran instead); "unmodelled" (it fails on the bound on the
+        unmodelled vehicles, or on a vehicle the plan did not model); "untraced" (the plan's
+        roll-out does not reach the present); "prediction" (a vehicle is where no branch of the
+        plan's roll-out put it: the failing one if it is, else the one off by most); and, where
+        every prediction held, yet the plan one step on fails, so that the terminal condition did
+        not carry it over: "cut_in" (it fails in a cut-in branch only, a lane change that only
+        the longer window admits) or "not_invariant" (the main roll-out fails).
+        """
+        n = self.settings.n_neighbours
+        obj, why, in_branch = self._failure(pred, check)
+        errors = {}  # vehicle id -> (its smallest distance to a branch's prediction [m], its name)
+        m = shift * self.predictor.spec.steps_per_action
+        trajs = [] if plan.rollout is None else [plan.rollout.traj] + [b.traj for b in plan.rollout.branches]
+        if trajs and m < trajs[0].shape[2]:
+            base = env.unwrapped
+            alive = {id(v) for v in base.road.vehicles}
+            named = [(0, base.vehicle, "the ego")] + [(1 + j, v, f"vehicle {j} of the plan")
+                                                     for j, v in enumerate(plan.neighbours) if v is not None]
+            for row, v, name in named:
+                if id(v) in alive:
+                    errors[id(v)] = (min(math.hypot(float(v.position[0]) - t[row, 0, m], float(v.position[1]) - t[row, 1, m])
+                                         for t in trajs), name)
+        failing = snap.neighbours[obj] if obj is not None and obj < n else None
+        worst = max(errors.values(), key=lambda e: e[0]) if errors else None
+        result = {"object": obj, "vehicle_error": None if worst is None else worst[0]}
+        if not plan.followed:
+            return {"cause": "not_followed", "detail": f"{why}; the plan was not executed since a dead end", **result}
+        if obj == n + 1 or (failing is not None and errors and id(failing) not in errors):
+            what = "the bound on the unmodelled vehicles" if obj == n + 1 else f"vehicle {obj}, not modelled by the plan"
+            return {"cause": "unmodelled", "detail": f"{why} ({what})", **result}
+        if not errors:
+            return {"cause": "untraced", "detail": why, **result}
+        if failing is not None and errors[id(failing)][0] > PREDICTION_TOLERANCE:
+            worst = errors[id(failing)]
+        if worst[0] > PREDICTION_TOLERANCE:
+            return {"cause": "prediction", "detail": f"{why}; {worst[1]} is {worst[0]:.2f} m from where the plan "
+                                                     f"predicted it {shift} step(s) ago", **result}
+        return {"cause": "cut_in" if in_branch else "not_invariant",
+                "detail": f"{why}; every vehicle within {PREDICTION_TOLERANCE} m of the plan's prediction", **result}
+
+    def _failure(self, pred: Prediction, check: _Assessment) -> tuple[int | None, str, bool]:
+        """The object (as in `binding`) on which an uncertified roll-out fails, how, and whether in
+        a cut-in branch only (the main roll-out alone would pass)."""
+        alone = self.assess(replace(pred, branches=[])) if pred.branches else check
+        in_branch = alone.certifies(self.settings.d_min)
+        if check.first_violation is not None:
+            obj = check.binding[0] if check.binding is not None else None
+            return obj, (f"gap {check.margin:.2f} m below d_min at simulation step {check.binding[1]}, "
+                         f"object {obj}"), in_branch
+        short = np.flatnonzero(check.constrained & ~(check.slack >= -1e-6))
+        if short.size:
+            obj = int(short[np.argmin(check.slack[short])])
+            return obj, f"terminal condition short by {-check.slack[obj]:.2f} m, object {obj}", in_branch
+        unseen = [int(j) for p in [pred, *pred.branches] for j in np.flatnonzero(self.stops_unseen(p))]
+        if unseen:
+            return unseen[0], f"the ego would stop unseen in the way of object {unseen[0]}", in_branch
+        return None, "not certified", in_branch
+
+    def _fallback_without_prediction(self, env, step, proposed, reason, start) -> Decision:
+        """The state cannot be predicted: brake (optimisation) or keep the proposal (heuristic),
+        uncertified; with a remembered plan (which cannot be re-verified), a dead end."""
         s = self.settings
         braking = s.a_min if self.kind == "optimisation" else None
         action = IDLE if self.kind == "optimisation" else proposed
+        plan = self._plan
+        remembered = plan is not None and plan.steps_since(env, env.unwrapped.config["simulation_frequency"]
+                                                           // env.unwrapped.config["policy_frequency"]) is not None
+        dead_end = {"cause": "bad_state", "detail": reason, "object": None, "vehicle_error": None} if remembered else None
         cert = Certificate(step=step, state_digest="", shield=self.kind, horizon=s.horizon, d_min=s.d_min,
                            proposed=proposed, executed=action, intervened=braking is not None or action != proposed,
                            certified=False, margin=None, correction=[0.0] * s.horizon, braking=braking,
-                           candidates=[], solve_ms=(time.perf_counter() - start) * 1e3, reason=reason)
+                           candidates=[], solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
+                           outcome="dead_end" if remembered else "uncertified", dead_end=dead_end)
         return Decision(action, 0.0, braking, cert)
 
     def describe(self) -> dict:

@@ -350,7 +350,7 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
 
 
 @pytest.mark.parametrize("heading_in", [False, True])
-def test_a_car_starting_a_change_onto_the_ego_lane_late_is_held_to_the_terminal_condition(heading_in):
+def test_a_car_starting_a_change_onto_the_ego_lane_late_is_held_to_the_terminal_condition(empty_env, heading_in):
     # A fast car 6 m behind, in the next lane at the end of the horizon (4 m from the ego's
     # target route), whose lane change onto it starts late in the horizon: it is not near by its
     # position yet, but the next decision's horizon sees it cut in behind the slow ego.
@@ -360,6 +360,7 @@ def test_a_car_starting_a_change_onto_the_ego_lane_late_is_held_to_the_terminal_
                       a_ego=np.zeros(m), terminal=np.array([15.0, 0.0, 24.0, -6.0, 0.0, 80.0]),
                       dy_target=np.array([-3.75, 50.0]), heading_to_ego_route=np.array([heading_in, False]))
     shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)  # the leaders' stopping distance follows the env's clock
     overlap = pred.dy < shield.settings.lateral_margin
     slack, constrained = shield.terminal_slack(pred, overlap)
     assert constrained[0] == heading_in and not constrained[1]
