@@ -31,6 +31,27 @@ def move_ego(env, lane_index, longitudinal, speed):
     return ego
 
 
+# The slow tier of the test files owned elsewhere, by test function (every parametrisation):
+# those that start a subprocess or took more than about 5 s (`pytest --durations=0`).
+# Tests in the other files carry `@pytest.mark.slow` themselves.
+SLOW_TESTS = {
+    "tests/test_agents.py::test_tiny_training_saves_and_loads",
+    "tests/test_agents.py::test_resume_after_kill_reproduces_the_step_counter",  # subprocess
+    "tests/test_agents.py::test_bad_training_arguments_are_one_line_exit_2",  # subprocess
+    "tests/test_experiments.py::test_a_chain_trains_every_stage_from_the_one_before",
+    "tests/test_experiments.py::test_finished_stages_are_skipped_and_a_lost_stage_is_redone",
+    "tests/test_experiments.py::test_report_pools_the_test_episodes",
+    "tests/test_experiments.py::test_bad_arguments_exit_2",  # subprocess
+    "tests/test_provenance.py::test_git_revision_is_the_imported_checkouts_not_the_working_directorys",  # subprocess
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.split("[")[0] in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture
 def empty_env():
     """A hard-mode env with no HDVs, reset with seed 0, for hand-made states."""

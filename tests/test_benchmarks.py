@@ -5,13 +5,20 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # every test runs a benchmark script in a subprocess
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_bench_env_prints_json():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_env.py"), "--states", "9",
-                          "--steps", "5", "--json"], capture_output=True, text=True, check=True)
+                          "--steps", "5", "--sim-steps", "6", "--json"], capture_output=True, text=True, check=True)
     result = json.loads(out.stdout)
+    for sim in result["simulation"].values():  # both paths, same states, the same episodes
+        assert sim["steps"] == 6 and sim["fast_step_ms_p50"] > 0 and sim["stock_step_ms_p50"] > 0
+        assert sim["max_abs_state_diff"] <= 1e-9 and sim["steps_with_different_flags"] == 0
     assert result["observation"]["states"] == 9
     assert result["observation"]["max_abs_diff"] <= 1e-6
     assert set(result["env_steps"]) == {"easy", "medium", "hard"}

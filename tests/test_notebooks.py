@@ -14,6 +14,7 @@ def test_the_three_notebooks_are_there():
     assert [p.name for p in NOTEBOOKS] == ["a_scenario.ipynb", "b_shield.ipynb", "c_results.ipynb"]
 
 
+@pytest.mark.slow  # starts a kernel
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_notebook_executes(path):
     nb = nbformat.read(path, as_version=4)

@@ -3,13 +3,16 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import gymnasium
 import numpy as np
 import pytest
 
 import shieldopt
 from shieldopt import verify as verify_mod
 from shieldopt.cli import main
+from shieldopt.policy import MLPPolicy
 from shieldopt.recheck import RecheckResult, recheck
 from shieldopt.shield import Shield
 
@@ -17,17 +20,20 @@ SUMMARY_KEYS = {"episodes", "collisions", "collision_rate", "collision_ci95", "a
                 "interventions", "certified", "violations", "min_margin", "solve_ms_p50", "solve_ms_p99"}
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "shieldopt.cli", *args], capture_output=True, text=True)
+def one_error_line(capsys) -> str:
+    """The single stderr line of a failed command (and no traceback)."""
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
 
 
-def test_verify_json_shape_and_files(tmp_path):
-    out = run_cli("verify", "--mode", "easy", "--episodes", "1", "--out", str(tmp_path), "--json")
-    assert out.returncode in (0, 1), out.stderr
-    summary = json.loads(out.stdout)
+def test_verify_json_shape_and_files(tmp_path, capsys):
+    code = main(["verify", "--mode", "easy", "--episodes", "1", "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out)
     assert {"shield", "horizon", "policy", "seed", "modes", "violations"} <= set(summary)
     assert SUMMARY_KEYS <= set(summary["modes"]["easy"])
-    assert out.returncode == (1 if summary["violations"] else 0)
+    assert code == (1 if summary["violations"] else 0)
     lines = (tmp_path / "certificates.jsonl").read_text().splitlines()
     assert len(lines) == summary["modes"]["easy"]["decisions"] > 0
     row = json.loads(lines[0])
@@ -35,6 +41,18 @@ def test_verify_json_shape_and_files(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["modes"]["easy"]["episodes"] == 1
 
 
+@pytest.mark.slow  # runs git
+def test_the_default_output_is_git_ignored():
+    root = Path(__file__).resolve().parents[1]
+    assert verify_mod.VerifyConfig().out == verify_mod.DEFAULT_OUT
+    probe = verify_mod.DEFAULT_OUT / "summary.json"
+    out = subprocess.run(["git", "check-ignore", "-q", str(probe)], cwd=root)
+    if out.returncode == 128:
+        pytest.skip("not a git checkout")
+    assert out.returncode == 0, f"{probe} is not git-ignored"
+
+
+@pytest.mark.slow
 def test_small_sample_has_no_refuted_certificates(tmp_path):
     cfg = verify_mod.VerifyConfig(modes=("easy", "medium", "hard"), episodes=2, seed=7, policy="random",
                                   out=tmp_path)
@@ -56,18 +74,37 @@ def test_a_violated_certificate_exits_1(tmp_path, monkeypatch):
     (["--shield", "magic"], "invalid choice"),
     (["--tolerance", "nan"], "tolerance"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tmp_path, args, fragment):
-    out = run_cli("verify", "--out", str(tmp_path), *args)
-    assert out.returncode == 2
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1 and fragment in lines[0] and "Traceback" not in out.stderr
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, fragment):
+    assert main(["verify", "--out", str(tmp_path), *args]) == 2
+    assert fragment in one_error_line(capsys)
 
 
-def test_a_corrupt_policy_file_is_one_line_and_exit_2(tmp_path):
-    bad = tmp_path / "policy.pt"
-    bad.write_bytes(b"\x00not a checkpoint")
-    out = run_cli("verify", "--policy", str(bad), "--out", str(tmp_path / "o"))
-    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+@pytest.mark.parametrize("name, data", [("policy.pt", b"\x00not a checkpoint"), ("policy.npz", b"PK\x03\x04junk")])
+def test_a_corrupt_policy_file_is_one_line_and_exit_2(tmp_path, capsys, name, data):
+    bad = tmp_path / name
+    bad.write_bytes(data)
+    assert main(["verify", "--mode", "easy", "--episodes", "1", "--policy", str(bad), "--out", str(tmp_path / "o")]) == 2
+    assert str(bad) in one_error_line(capsys)
+
+
+class _NaNAfter(gymnasium.Wrapper):
+    """An env whose observations turn NaN after a few steps, as a broken one's would."""
+
+    def __init__(self, env, after: int = 2) -> None:
+        super().__init__(env)
+        self.after, self.n = after, 0
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        self.n += 1
+        return (obs * np.nan if self.n >= self.after else obs), *rest
+
+
+@pytest.mark.parametrize("policy", ["safe-sacd", "idle"])
+def test_a_nan_observation_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, policy):
+    monkeypatch.setattr(verify_mod, "make_env", lambda mode: _NaNAfter(shieldopt.make_env(mode)))
+    assert main(["verify", "--mode", "easy", "--episodes", "1", "--policy", policy, "--out", str(tmp_path)]) == 2
+    assert "NaN" in one_error_line(capsys)
 
 
 def test_recheck_refutes_an_inflated_claim_and_accepts_an_honest_one():
@@ -87,25 +124,48 @@ def test_unshielded_verify_reports_collisions(tmp_path):
     cfg = verify_mod.VerifyConfig(modes=("hard",), episodes=3, seed=0, shield="none", policy="faster", out=tmp_path)
     m = verify_mod.run(cfg, progress=False)["modes"]["hard"]
     assert m["decisions"] == 0 and m["episodes"] == 3
+    assert m["collisions"] > 0  # always FASTER, unshielded, in hard traffic
     assert 0 <= m["collision_ci95"][0] <= m["collision_rate"] <= m["collision_ci95"][1] <= 1
 
 
 def test_the_default_policy_is_the_shipped_agent(tmp_path, monkeypatch):
     assert verify_mod.VerifyConfig().policy == verify_mod.DEFAULT_POLICY == "safe-sacd"
-    assert callable(verify_mod.load_policy("safe-sacd"))  # the checkpoint ships with the package
-    monkeypatch.setitem(verify_mod.SHIPPED_POLICIES, "safe-sacd", tmp_path / "gone.pt")
+    policy = verify_mod.load_policy("safe-sacd")  # the weights ship with the package
+    assert isinstance(policy, MLPPolicy) and (policy.obs_dim, policy.n_actions) == (25, 5)
+    monkeypatch.setitem(verify_mod.SHIPPED_POLICIES, "safe-sacd", tmp_path / "gone.npz")
     with pytest.raises(ValueError, match="missing from the installation"):
         verify_mod.load_policy("safe-sacd")
 
 
+def test_the_default_policy_runs_without_torch(tmp_path, monkeypatch):
+    # None in sys.modules makes any import of the name fail, as in an environment without it.
+    for name in ("torch", "agents", "agents.checkpoint", "agents.sacd"):
+        monkeypatch.setitem(sys.modules, name, None)
+    cfg = verify_mod.VerifyConfig(modes=("easy",), episodes=1, out=tmp_path, recheck=False)
+    summary = verify_mod.run(cfg, progress=False)
+    assert summary["policy"] == "safe-sacd" and summary["modes"]["easy"]["decisions"] > 0
+
+
+def test_a_training_checkpoint_without_torch_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    for name in ("torch", "agents", "agents.checkpoint"):
+        monkeypatch.setitem(sys.modules, name, None)
+    ckpt = tmp_path / "model.pt"
+    ckpt.write_bytes(b"any")
+    assert main(["verify", "--policy", str(ckpt), "--out", str(tmp_path / "o")]) == 2
+    assert "agents extra" in one_error_line(capsys)
+
+
+@pytest.mark.slow
+def test_the_console_command_gives_one_line_errors(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "shieldopt.cli", "verify", "--mode", "extreme"],
+                         capture_output=True, text=True)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
+
+
 @pytest.mark.parametrize("seed, step", [(1100098, 75), (1100002, 31)])
 def test_a_traced_refutation_holds_now(seed, step):
-    # Two certificates of the 300-episode re-check (hard mode, random policy), refuted at the
-    # session's starting code (762954f) and traced with scripts/trace_decision.py:
-    # * 1100098/75 (2.40 m claimed, 0.43 m simulated): the ego's leader may leave once the ego has
-    #   turned back (branches), and its unmodelled leader, merging off a queue, creeps (model);
-    # * 1100002/31 (7.76 m against 6.79 m): a second change's branch brakes for the merge lane
-    #   the car is still leaving.
+    # Two certificates of a random-policy re-check that were once refuted (scripts/trace_decision.py
+    # traces one): the replayed decision must be certified and its re-check must hold.
     from shieldopt.wrapper import ShieldWrapper
     policy = verify_mod.load_policy("random")
     shield = Shield("optimisation", 7)
