@@ -45,17 +45,37 @@ class ACKTR(nn.Module):
         return int(np.argmax(probs)) if deterministic else int(rng.choice(self.n_actions, p=probs / probs.sum()))
 
     @torch.no_grad()
+    def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Sampled actions for a batch of observations (one per env worker), in one forward pass."""
+        probs = F.softmax(self.pi(torch.as_tensor(obs, dtype=torch.float32).reshape(len(obs), -1)), -1)
+        return np.array([rng.choice(self.n_actions, p=p / p.sum()) for p in probs.numpy().astype(np.float64)])
+
+    @torch.no_grad()
     def value(self, obs: np.ndarray) -> float:
         return float(self.v(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1))[0, 0])
 
-    def update(self, obs, actions, rewards, dones, last_value: float, generator: torch.Generator) -> dict:
-        """One ACKTR step on a rollout (arrays over time); `dones` marks episode ends."""
+    @torch.no_grad()
+    def values(self, obs: np.ndarray) -> np.ndarray:
+        """V of a batch of observations."""
+        return self.v(torch.as_tensor(obs, dtype=torch.float32).reshape(len(obs), -1))[:, 0].numpy()
+
+    def update(self, obs, actions, rewards, dones, last_value, generator: torch.Generator) -> dict:
+        """One ACKTR step on a rollout: arrays over time (T,) or over time and workers (T, n).
+
+        `dones` marks episode ends, after which the return restarts; `last_value`
+        (a float, or one per worker) bootstraps the return after the last step.
+        """
         cfg = self.cfg
-        returns = np.zeros(len(rewards), np.float32)
-        running = last_value
+        rewards = np.asarray(rewards, np.float32)
+        dones = np.asarray(dones, np.float32)
+        returns = np.zeros_like(rewards)
+        running = np.asarray(last_value, np.float32) if rewards.ndim > 1 else np.float32(last_value)
         for t in reversed(range(len(rewards))):
             running = rewards[t] + cfg.gamma * running * (1.0 - dones[t])
             returns[t] = running
+        returns = returns.reshape(-1)
+        obs = np.asarray(obs, np.float32).reshape(len(returns), -1)
+        actions = np.asarray(actions).reshape(-1)
         obs_t = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
         logits = self.pi(obs_t)
         values = self.v(obs_t).squeeze(-1)

@@ -1,9 +1,23 @@
-"""Checkpoints: atomic writes, clear errors on a missing or corrupt file, and policies for verify."""
+"""Checkpoints: atomic writes, safe reads, and clear one-line errors on a missing, corrupt or foreign file.
+
+Reading uses `torch.load(weights_only=True)`: the unpickler builds tensors,
+plain containers, numbers, strings and bytes, plus the few numpy types in
+`SAFE_NUMPY` that checkpoints written before this module stored (numpy arrays
+of the replay buffer, numpy integers such as `Discrete.n`). Anything else, a
+pickled callable above all, is refused before it can run. New checkpoints hold
+only tensors and plain containers (`plain` converts), so they need no
+allow-list at all.
+
+Of `agents` this module imports only `agents.policies`, which imports no
+trainer: train, evaluation and experiments depend on it, never the reverse.
+"""
 
 from __future__ import annotations
 
 import io
 import os
+import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -11,26 +25,63 @@ import torch
 
 from shieldopt.io import atomic_write_bytes
 
+from agents.policies import PolicyError, policy_from_payload
+
 FORMAT = "shieldopt-agent-v1"
 
 
+def _numpy_globals() -> list:
+    """The numpy reconstructors that old checkpoints reference: arrays, dtypes and scalars, nothing callable."""
+    core = getattr(np, "_core", None) or np.core
+    multiarray = core.multiarray
+    return [np.ndarray, np.dtype, multiarray._reconstruct, multiarray.scalar,
+            *{type(np.dtype(t)) for t in ("f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "?")}]
+
+
+SAFE_NUMPY = _numpy_globals()
+
+
 class CheckpointError(ValueError):
-    """A checkpoint that is missing, unreadable or not one of ours."""
+    """A checkpoint that is missing, unreadable, unsafe or not one of ours."""
+
+
+def plain(obj):
+    """`obj` with numpy arrays turned into tensors and numpy scalars into Python numbers, recursively."""
+    if isinstance(obj, dict):
+        return {k: plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(plain(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
 
 
 def save(path: str | os.PathLike, payload: dict) -> None:
     """Write `payload` with torch.save, atomically: a reader sees the old file or the new one."""
     buffer = io.BytesIO()
-    torch.save({"format": FORMAT, **payload}, buffer)
+    torch.save(plain({"format": FORMAT, **payload}), buffer)
     atomic_write_bytes(path, buffer.getvalue())
 
 
+def _refusal(exc: Exception) -> str:
+    """The one global that torch's weights-only unpickler refused, out of its multi-paragraph message."""
+    found = re.search(r"GLOBAL ([\w.]+)", str(exc)) or re.search(r"Unsupported (?:global|operand)[^\n]*", str(exc))
+    return found.group(1) if found and found.groups() else (found.group(0) if found else type(exc).__name__)
+
+
 def load(path: str | os.PathLike) -> dict:
+    """The payload of a checkpoint written by `save` (or by this project before), read without running code."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        with torch.serialization.safe_globals(SAFE_NUMPY):
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"refusing checkpoint {path}: it holds a pickled object that is not plain data "
+                              f"({_refusal(exc)})") from None
     except Exception as exc:  # torch raises many types on a corrupt file
         raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
@@ -40,32 +91,7 @@ def load(path: str | os.PathLike) -> dict:
 
 def load_policy(path: str | os.PathLike):
     """A policy(env, rng, obs) -> action from a checkpoint: the trained actor's most likely action."""
-    from agents.sacd import SACD, SACDConfig
-
-    payload = load(path)
-    if payload.get("algo") in ("ppo", "a2c"):
-        from agents.train import sb3_class
-
-        try:
-            model = sb3_class(payload["algo"]).load(io.BytesIO(payload["sb3_zip"]), device="cpu")
-        except Exception as exc:  # SB3 raises many types on bad archives
-            raise CheckpointError(f"{path}: cannot restore the {payload['algo']} model ({type(exc).__name__})") from None
-        return lambda env, rng, obs: int(model.predict(obs, deterministic=True)[0])
-    if payload.get("algo") == "acktr":
-        from agents.acktr import ACKTR, ACKTRConfig
-
-        model = ACKTR(payload["obs_dim"], payload["n_actions"], ACKTRConfig(**payload["config"]["acktr"]))
-    elif payload.get("algo") == "sacd":
-        model = SACD(payload["obs_dim"], payload["n_actions"], SACDConfig(**payload["config"]["sacd"]))
-    else:
-        raise CheckpointError(f"{path}: policies of algo {payload.get('algo')!r} are not supported")
     try:
-        model.load_state_dict(payload["model"])
-    except (RuntimeError, KeyError) as exc:
-        raise CheckpointError(f"{path}: the weights do not fit the network ({type(exc).__name__})") from None
-    model.eval()
-
-    def policy(env, rng, obs) -> int:
-        return model.act(np.asarray(obs, np.float32).reshape(-1), rng, deterministic=True)
-
-    return policy
+        return policy_from_payload(load(path), str(path))
+    except PolicyError as exc:
+        raise CheckpointError(str(exc)) from None

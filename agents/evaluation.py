@@ -1,43 +1,32 @@
-"""Test metrics under the SPEC §1 protocol: a fixed, recorded list of seeds and a Wilson interval on every rate."""
+"""Test metrics under the SPEC §1 protocol: a fixed, recorded seed stream and a Wilson interval on every rate."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from shieldopt import seeds as seed_streams
 from shieldopt.stats import wilson_interval
 
 from agents import checkpoint
+from agents.workers import run_episodes
 
-TEST_SEED_BASE = 20_000_000  # test episode i uses seed TEST_SEED_BASE + i; training and evaluation seeds lie below
+# Base seeds of the evaluation and test streams (shieldopt.seeds, purposes "eval" and "test"): the same
+# for every run and method, so that their curves and test metrics are measured on the same episodes.
+EVAL_SEED = 0
+TEST_SEED = 0
 
-
-def run_episodes(act, env, seeds) -> list[dict]:
-    """One record per episode of `act(obs) -> action` on `env`, reset with each of `seeds`."""
-    per_episode = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        done, ret, speeds, interventions = False, 0.0, [], 0
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
-            ret += float(reward)
-            speeds.append(float(info["speed"]))
-            interventions += int(info.get("shield", {}).get("intervened", False))
-            done = terminated or truncated
-        per_episode.append({"seed": seed, "return": ret, "length": len(speeds),
-                            "avg_speed": float(np.mean(speeds)), "speed_sum": float(np.sum(speeds)),
-                            "crashed": bool(info["crashed"]), "success": bool(info["success"]),
-                            "interventions": interventions})
-    return per_episode
+__all__ = ["EVAL_SEED", "TEST_SEED", "run_episodes", "summarise", "test_policy"]
 
 
-def test_policy(model_path, make_env, episodes: int, seed_base: int = TEST_SEED_BASE) -> dict:
-    """Run the checkpoint's greedy policy for `episodes` episodes of `make_env()` and summarise them."""
+def test_policy(model_path, make_env, episodes: int, mode: str, seed: int = TEST_SEED) -> dict:
+    """Run the checkpoint's greedy policy for `episodes` test episodes of `make_env()` (traffic `mode`)."""
     policy = checkpoint.load_policy(model_path)
     env = make_env()
     rng = np.random.default_rng(0)
-    per_episode = run_episodes(lambda obs: policy(env, rng, obs), env, range(seed_base, seed_base + episodes))
+    seeds = seed_streams.episode_seeds("test", mode, seed, episodes)
+    per_episode = run_episodes(lambda obs: policy(env, rng, obs), env, seeds)
     env.close()
-    return summarise(per_episode)
+    return {**summarise(per_episode), "seed_stream": seed_streams.describe("test", mode, seed)}
 
 
 def summarise(per_episode: list[dict]) -> dict:

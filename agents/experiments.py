@@ -78,15 +78,18 @@ GRIDS: dict[str, tuple[list[Run], Budget]] = {
 }
 
 
-def run_chain(run: Run, budget: Budget, root: str) -> dict:
-    """Train and test the stages of one run that are not done yet; returns {mode: 'done'|'trained'|'skipped'}."""
+def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
+    """Train and test the stages of one run that are not done yet; returns {mode: 'done'|'trained'|'skipped'}.
+
+    `workers` env processes per run: run_grid gives each of its parallel runs its share of the cores.
+    """
     import torch
 
     from agents.evaluation import test_policy
     from agents.sacd import SACDConfig
     from agents.train import TrainConfig, make, train
 
-    torch.set_num_threads(1)  # one core per run: --jobs runs share the machine
+    torch.set_num_threads(1)  # the machine's cores go to the parallel runs and their env workers
     status, previous = {}, None
     for mode in CURRICULUM:
         out = Path(root) / run.name / mode
@@ -95,7 +98,8 @@ def run_chain(run: Run, budget: Budget, root: str) -> dict:
         cfg = TrainConfig(algo=run.algo, shield=run.shield, horizon=run.horizon, mode=mode,
                           steps=getattr(budget, mode), seed=run.seed, out=str(out),
                           init_from=None if previous is None else str(previous / "model.pt"),
-                          eval_episodes=budget.eval_episodes, checkpoint_every=budget.checkpoint_every, sacd=sacd)
+                          eval_episodes=budget.eval_episodes, checkpoint_every=budget.checkpoint_every,
+                          workers=workers, sacd=sacd)
         previous = out
         if (out / "test.json").exists():
             status[mode] = "skipped"
@@ -104,7 +108,7 @@ def run_chain(run: Run, budget: Budget, root: str) -> dict:
         if not (out / "model.pt").exists():
             train(cfg, resume=(out / "checkpoint.pt").exists(), progress=False)
         trained_s = time.perf_counter() - t0
-        result = test_policy(out / "model.pt", lambda: make(cfg), budget.test_episodes)
+        result = test_policy(out / "model.pt", lambda: make(cfg), budget.test_episodes, mode)
         atomic_write_json(out / "test.json", {"run": run.name, "mode": mode, **asdict(run), "budget": asdict(budget),
                                               "train_s": trained_s, "test_s": time.perf_counter() - t0 - trained_s,
                                               "test": result, "provenance": provenance()})
@@ -114,9 +118,9 @@ def run_chain(run: Run, budget: Budget, root: str) -> dict:
     return status
 
 
-def _worker(run: Run, budget: Budget, root: str) -> tuple[str, dict | str]:
+def _worker(run: Run, budget: Budget, root: str, workers: int = 1) -> tuple[str, dict | str]:
     try:
-        return run.name, run_chain(run, budget, root)
+        return run.name, run_chain(run, budget, root, workers)
     except Exception:  # one failed run must not stop the grid; its traceback goes to the log
         return run.name, "failed:\n" + traceback.format_exc()
 
@@ -134,8 +138,11 @@ def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False) -> int:
         remote = ray.remote(num_cpus=1)(_worker)
         results = ray.get([remote.remote(r, budget, root) for r in runs])
     else:
+        from agents.workers import cpu_count
+
+        workers = max(1, cpu_count() // jobs)  # env processes per run
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = [pool.submit(_worker, r, budget, root) for r in runs]
+            futures = [pool.submit(_worker, r, budget, root, workers) for r in runs]
             results = []
             for future in as_completed(futures):
                 results.append(future.result())

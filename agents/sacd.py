@@ -7,8 +7,9 @@ shield, the replay buffer stores the executed action (Algorithm 1, line 19).
 
 from __future__ import annotations
 
+import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -18,17 +19,46 @@ from torch.nn import functional as F
 
 @dataclass(frozen=True)
 class SACDConfig:
-    """Hyperparameters; defaults from the paper's Table II where it gives them."""
+    """Hyperparameters: the paper's Table II where it gives them, except the update cost (below).
 
-    batch_size: int = 256  # minibatch [transitions]
+    The update cost is set by three knobs: an update every `update_every` env
+    steps (all workers together), of `gradient_steps` gradient steps on
+    minibatches of `batch_size`. The paper's 256 every 4 steps costs about
+    5 ms of learner time per env step (one update of batch 256 is ~20 ms on
+    one core here), as much as the whole shielded env step will cost once it is
+    fast, so on the 2-core machine it would halve the rate. The default keeps
+    the paper's replay ratio of gradient steps per env step in halves: batch
+    128, one step every 4 env steps, which samples each transition 32 times per
+    256 env steps instead of 64 and costs about half. `PAPER` restores Table II.
+    """
+
+    batch_size: int = 128  # minibatch [transitions]; the paper's is 256
     buffer_size: int = 500_000  # replay memory [transitions]
     gamma: float = 0.99  # discount
     start_steps: int = 1000  # uniform-random actions before learning [env steps]
-    update_every: int = 4  # env steps per gradient step
+    update_every: int = 4  # env steps between updates, counted over all workers
+    gradient_steps: int = 1  # gradient steps per update
     target_update_every: int = 8000  # env steps between hard target updates
     lr: float = 3e-4  # Adam learning rate, all three losses
     hidden: int = 256  # width of the two hidden layers
     target_entropy_ratio: float = 0.5  # target entropy = ratio · ln|A|; 0.98 lets α grow without bound
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "buffer_size", "update_every", "gradient_steps", "target_update_every", "hidden"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.start_steps < 0:
+            raise ValueError(f"--start-steps must be non-negative, got {self.start_steps}")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SACDConfig":
+        """From a recorded config; keys of older versions are dropped, new ones take their defaults."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+# The paper's Table II: batch 256, an update of one gradient step every 4 env steps.
+PAPER = replace(SACDConfig(), batch_size=256, update_every=4, gradient_steps=1)
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -61,16 +91,45 @@ class ReplayBuffer:
                 "terminated": torch.from_numpy(self.terminated[idx])}
 
     def state_dict(self) -> dict:
+        """The filled part, losslessly compressed: {"capacity", "size", "pos", "npz": bytes}.
+
+        Almost every next_obs is the obs of a later transition, so observations
+        are stored once, in a table ordered by first appearance, and the two
+        columns become indices into it (sent as differences, which compress to
+        nearly nothing). With np.savez_compressed this is about 65 bytes per
+        transition instead of 216 raw, so a checkpoint of 10^5 transitions is
+        small enough to commit and carry to another machine.
+        """
         n = self.size
-        return {"capacity": self.capacity, "size": n, "pos": self.pos, "obs": self.obs[:n].copy(),
-                "next_obs": self.next_obs[:n].copy(), "actions": self.actions[:n].copy(),
-                "rewards": self.rewards[:n].copy(), "terminated": self.terminated[:n].copy()}
+        both = np.concatenate([self.obs[:n], self.next_obs[:n]])
+        table, first, inverse = np.unique(both, axis=0, return_index=True, return_inverse=True)
+        order = np.argsort(first, kind="stable")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        idx = rank[inverse.reshape(-1)].astype(np.int64)
+        obs_idx, next_idx = idx[:n], idx[n:]
+        buf = io.BytesIO()
+        np.savez_compressed(buf, table=table[order], obs_step=np.diff(obs_idx, prepend=0),
+                            next_offset=next_idx - obs_idx, actions=self.actions[:n].astype(np.uint8),
+                            rewards=self.rewards[:n], terminated=self.terminated[:n].astype(np.bool_))
+        return {"capacity": self.capacity, "size": n, "pos": self.pos, "npz": buf.getvalue()}
 
     def load_state_dict(self, d: dict) -> None:
-        n = d["size"]
-        self.size, self.pos = n, d["pos"]
+        """Restore from `state_dict()`, or from the uncompressed arrays that older checkpoints stored."""
+        n = int(d["size"])
+        if n > self.capacity:
+            raise ValueError(f"the saved replay buffer holds {n} transitions, more than its capacity {self.capacity}")
+        self.size, self.pos = n, int(d["pos"])
+        if "npz" in d:
+            with np.load(io.BytesIO(d["npz"]), allow_pickle=False) as z:
+                obs_idx = np.cumsum(z["obs_step"])
+                self.obs[:n], self.next_obs[:n] = z["table"][obs_idx], z["table"][obs_idx + z["next_offset"]]
+                self.actions[:n], self.rewards[:n] = z["actions"], z["rewards"]
+                self.terminated[:n] = z["terminated"]
+            return
         for name in ("obs", "next_obs", "actions", "rewards", "terminated"):
-            getattr(self, name)[:n] = d[name]
+            value = d[name]
+            getattr(self, name)[:n] = value.numpy() if hasattr(value, "numpy") else value
 
 
 class SACD(nn.Module):
@@ -105,6 +164,12 @@ class SACD(nn.Module):
             return int(np.argmax(probs))
         return int(rng.choice(self.n_actions, p=probs / probs.sum()))
 
+    @torch.no_grad()
+    def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Sampled actions for a batch of observations (one per env worker), in one forward pass."""
+        probs, _ = self.probabilities(torch.as_tensor(obs, dtype=torch.float32).reshape(len(obs), -1))
+        return np.array([rng.choice(self.n_actions, p=p / p.sum()) for p in probs.numpy().astype(np.float64)])
+
     def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The three objectives: soft Q (with Eq. 1's V), policy (Eq. 3) and temperature (Eq. 2)."""
         alpha = self.log_alpha.exp()
@@ -114,12 +179,11 @@ class SACD(nn.Module):
             next_v = (next_probs * (next_q - alpha * next_logp)).sum(-1)  # Eq. (1)
             target = batch["rewards"] + self.cfg.gamma * (1 - batch["terminated"]) * next_v
         a = batch["actions"].unsqueeze(-1)
-        q1 = self.q1(batch["obs"]).gather(-1, a).squeeze(-1)
-        q2 = self.q2(batch["obs"]).gather(-1, a).squeeze(-1)
+        q1_all, q2_all = self.q1(batch["obs"]), self.q2(batch["obs"])
+        q1, q2 = q1_all.gather(-1, a).squeeze(-1), q2_all.gather(-1, a).squeeze(-1)
         q_loss = 0.5 * (F.mse_loss(q1, target) + F.mse_loss(q2, target))
         probs, logp = self.probabilities(batch["obs"])
-        with torch.no_grad():
-            q_min = torch.min(self.q1(batch["obs"]), self.q2(batch["obs"]))
+        q_min = torch.min(q1_all, q2_all).detach()  # the critics' forward pass, reused without its graph
         pi_loss = (probs * (alpha.detach() * logp - q_min)).sum(-1).mean()  # Eq. (3)
         alpha_loss = (probs.detach() * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum(-1).mean()  # Eq. (2)
         entropy = -(probs * logp).sum(-1).mean()
@@ -127,9 +191,17 @@ class SACD(nn.Module):
                 "alpha_value": alpha.detach()}
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One gradient step of all three losses.
+
+        Each loss reaches only its own parameters (the policy loss sees α and
+        the critics detached, the temperature loss the policy detached), so one
+        backward pass of their sum gives each optimiser exactly the gradient of
+        its own loss, with one pass's overhead instead of three.
+        """
         out = self.losses(batch)
-        for opt, loss in ((self.q_opt, out["q"]), (self.pi_opt, out["pi"]), (self.alpha_opt, out["alpha"])):
+        for opt in (self.q_opt, self.pi_opt, self.alpha_opt):
             opt.zero_grad()
-            loss.backward()
+        (out["q"] + out["pi"] + out["alpha"]).backward()
+        for opt in (self.q_opt, self.pi_opt, self.alpha_opt):
             opt.step()
         return {k: float(v.detach()) for k, v in out.items()}

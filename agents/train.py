@@ -2,13 +2,25 @@
 
     python -m agents.train --algo sacd --shield none|heuristic|optimisation --horizon 7
                            --mode easy|medium|hard --steps N --seed S --out DIR
-                           [--init-from CKPT] [--resume]
+                           [--workers 2] [--paper-settings] [--init-from CKPT] [--resume]
 
-Writes DIR/config.json (the resolved config), DIR/metrics.csv (one row per
-training episode and per evaluation), DIR/checkpoint.pt (atomic, every
---checkpoint-every steps and at the end; --resume continues from it with the
-same step counter) and DIR/model.pt (the final policy). Uses only the public
-API of shieldopt.
+Writes DIR/config.json (the resolved config, with the seed streams),
+DIR/metrics.csv (one row per training episode and per evaluation),
+DIR/checkpoint.pt (atomic, every --checkpoint-every steps and at the end) and
+DIR/model.pt (the final policy). Uses only the public API of shieldopt.
+
+Speed on a small machine: the envs run in `--workers` processes (2 by
+default, one per core here) while the learner acts for all of them in one
+forward pass and runs its gradient steps during their env step; the periodic
+evaluation runs in a process of its own. `--workers 1` keeps the env in the
+learner's process and `--eval-inline` evaluates there, as earlier versions did.
+
+Resume: checkpoint.pt holds everything a run needs to go on (weights,
+optimisers, random states, the losslessly compressed replay buffer, the step
+and episode counters, the evaluations still running), and is small enough to
+commit: `--resume` continues from it on any machine. Episodes that were under
+way at the checkpoint are dropped (their transitions stay in the buffer), and
+each worker resumes with its next episode seed.
 """
 
 from __future__ import annotations
@@ -25,14 +37,15 @@ import numpy as np
 import torch
 
 import shieldopt
+from shieldopt import seeds as seed_streams
 from shieldopt.io import atomic_write_json, atomic_write_text
-from shieldopt.shield import Shield
-from shieldopt.wrapper import ShieldWrapper
 
 from agents import checkpoint
 from agents.acktr import ACKTR, ACKTRConfig
-from agents.evaluation import run_episodes
-from agents.sacd import SACD, ReplayBuffer, SACDConfig
+from agents.evaluation import EVAL_SEED
+from agents.policies import SB3_ALGOS, sb3_class
+from agents.sacd import PAPER, SACD, ReplayBuffer, SACDConfig
+from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes, Step
 
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
 SHIELDS = ("none", "heuristic", "optimisation")
@@ -46,13 +59,15 @@ class TrainConfig:
     shield: str = "optimisation"  # shield during training and evaluation
     horizon: int = 7  # T_n of the shield
     mode: str = "easy"
-    steps: int = 100_000  # env steps
+    steps: int = 100_000  # env steps, all workers together
     seed: int = 0
     out: str = "runs/sacd"
     init_from: str | None = None  # checkpoint whose weights start this run (curriculum)
     eval_every_episodes: int = 50  # the paper's evaluation interval
     eval_episodes: int = 10  # episodes per evaluation, on fixed seeds
     checkpoint_every: int = 5000  # env steps
+    workers: int = 2  # env processes (one per core of the 2-core machine); 1 = the env in this process
+    eval_in_worker: bool = True  # evaluate in a process of its own, so that training does not wait
     sacd: SACDConfig = field(default_factory=SACDConfig)
     acktr: ACKTRConfig = field(default_factory=ACKTRConfig)
 
@@ -63,36 +78,24 @@ class TrainConfig:
             raise ValueError(f"unknown shield {self.shield!r}; expected one of {list(SHIELDS)}")
         if self.mode not in shieldopt.MODES:
             raise ValueError(f"unknown mode {self.mode!r}; expected one of {sorted(shieldopt.MODES)}")
-        for name in ("horizon", "steps", "eval_every_episodes", "eval_episodes", "checkpoint_every"):
+        for name in ("horizon", "steps", "eval_every_episodes", "eval_episodes", "checkpoint_every", "workers"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.seed < 0:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
 
+    @property
+    def spec(self) -> EnvSpec:
+        return EnvSpec(self.mode, self.shield, self.horizon)
+
+    def eval_seeds(self) -> list[int]:
+        """The fixed evaluation episodes: the same for every run, so that curves compare."""
+        return seed_streams.episode_seeds("eval", self.mode, EVAL_SEED, self.eval_episodes)
+
 
 def make(cfg: TrainConfig):
-    env = shieldopt.make_env(cfg.mode)
-    if cfg.shield != "none":
-        env = ShieldWrapper(env, Shield(cfg.shield, cfg.horizon))
-    return env
-
-
-def evaluate(act, cfg: TrainConfig, n: int, seed_base: int = 10_000_000) -> dict:
-    """The deterministic policy `act(obs) -> action` on fixed seeds: return, speed, collision and success."""
-    env = make(cfg)
-    episodes = run_episodes(act, env, range(seed_base, seed_base + n))
-    env.close()
-    steps = sum(e["length"] for e in episodes)
-    return {"episodes": n, "return": float(np.mean([e["return"] for e in episodes])),
-            "avg_speed": sum(e["speed_sum"] for e in episodes) / steps,
-            "collision_rate": sum(e["crashed"] for e in episodes) / n,
-            "success_rate": sum(e["success"] for e in episodes) / n,
-            "interventions": sum(e["interventions"] for e in episodes)}
-
-
-def _policy_payload(model: SACD, cfg: TrainConfig, obs_dim: int) -> dict:
-    return {"algo": cfg.algo, "obs_dim": obs_dim, "n_actions": model.n_actions, "config": _jsonable(cfg),
-            "model": model.state_dict()}
+    """The env of `cfg` (mode and shield) in this process."""
+    return cfg.spec.make()
 
 
 def _jsonable(cfg: TrainConfig) -> dict:
@@ -100,15 +103,16 @@ def _jsonable(cfg: TrainConfig) -> dict:
 
 
 def _csv(rows: list[dict]) -> str:
+    """Rows by step; an evaluation (which may finish later in its worker) after the episode that asked for it."""
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS)
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows(sorted(rows, key=lambda r: (r["step"], r["kind"] == "eval")))
     return buf.getvalue()
 
 
 class EpisodeLog:
-    """Per-episode training statistics, appended to the metric rows when an episode ends."""
+    """Per-episode training statistics of one worker, appended to the metric rows when an episode ends."""
 
     def __init__(self, rows: list[dict]) -> None:
         self.rows = rows
@@ -130,237 +134,324 @@ class EpisodeLog:
                           "interventions": self.interventions})
         self.clear()
 
-    def evaluation(self, step: int, episode: int, result: dict) -> None:
-        self.rows.append({"kind": "eval", "step": step, "episode": episode, "length": "", **result})
+
+def evaluation_row(step: int, episode: int, result: dict) -> dict:
+    return {"kind": "eval", "step": step, "episode": episode, "length": "", **result}
 
 
-def _start(cfg: TrainConfig, ckpt_path: Path, resume: bool, model, restore) -> tuple[int, int, list[dict]]:
-    """Resume from `ckpt_path` (restore(state) reloads what only this algo keeps), or start from
-    `cfg.init_from`'s weights, or fresh; write config.json. Returns (step, episode, rows)."""
-    if resume and ckpt_path.exists():
-        state = checkpoint.load(ckpt_path)
-        model.load_state_dict(state["model"])
-        restore(state)
-        step, episode, rows = state["step"], state["episode"], state["rows"]
-    else:
-        step, episode, rows = 0, 0, []
-        if cfg.init_from:
-            model.load_state_dict(checkpoint.load(cfg.init_from)["model"])
-    atomic_write_json(Path(cfg.out) / "config.json", {**_jsonable(cfg), "resumed_at_step": step if resume else None})
-    return step, episode, rows
+class Run:
+    """What every algorithm's loop shares: the folder, the logs, the evaluator and the checkpoint files."""
+
+    def __init__(self, cfg: TrainConfig, resume: bool) -> None:
+        self.cfg, self.out = cfg, Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt_path = self.out / "checkpoint.pt"
+        self.state = checkpoint.load(self.ckpt_path) if resume and self.ckpt_path.exists() else None
+        self.resumed_at = self.state["step"] if self.state else (0 if resume else None)
+        self.step = self.state["step"] if self.state else 0
+        self.episode = self.state["episode"] if self.state else 0
+        self.rows: list[dict] = self.state["rows"] if self.state else []
+        self.evaluator = Evaluator(cfg.spec, cfg.eval_seeds(), background=cfg.eval_in_worker)
+        self.logs = [EpisodeLog(self.rows) for _ in range(cfg.workers)]
+
+    def initial_weights(self) -> dict | None:
+        """The saved model of a resumed run, or the curriculum's starting weights, or None."""
+        if self.state:
+            return self.state["model"]
+        if self.cfg.init_from:
+            return checkpoint.load(self.cfg.init_from)["model"]
+        return None
+
+    def worker_episodes(self) -> list[int] | None:
+        return list(self.state["worker_episodes"]) if self.state and "worker_episodes" in self.state else None
+
+    def write_config(self, extra: dict) -> None:
+        cfg = self.cfg
+        streams = {"train": {**seed_streams.describe("train", cfg.mode, cfg.seed),
+                             "split": f"worker w of {cfg.workers} plays episodes w, w + {cfg.workers}, ..."},
+                   "eval": {**seed_streams.describe("eval", cfg.mode, EVAL_SEED), "seeds": cfg.eval_seeds()}}
+        atomic_write_json(self.out / "config.json", {**_jsonable(cfg), "resumed_at_step": self.resumed_at,
+                                                     "seed_streams": streams, **extra})
+
+    def resubmit_pending(self) -> None:
+        for p in (self.state or {}).get("pending_evals", []):
+            self.evaluator.submit(p["payload"], p["step"], p["episode"])
+
+    def on_transition(self, worker: int, reward: float, done: bool, info: dict, payload) -> None:
+        """Log one transition of one worker (self.step already counts it); at an episode's end, maybe evaluate."""
+        self.logs[worker].add(reward, info)
+        if done:
+            self.episode += 1
+            self.logs[worker].close(self.step, self.episode, info)
+            if self.episode % self.cfg.eval_every_episodes == 0:
+                self.evaluator.submit(payload(), self.step, self.episode)
+
+    def collect_evaluations(self, wait: bool = False) -> None:
+        for step, episode, result in self.evaluator.poll(wait):
+            self.rows.append(evaluation_row(step, episode, result))
+
+    def save(self, extra: dict) -> None:
+        self.collect_evaluations()
+        checkpoint.save(self.ckpt_path, {**extra, "step": self.step, "episode": self.episode, "rows": self.rows,
+                                         "pending_evals": self.evaluator.pending()})
+        atomic_write_text(self.out / "metrics.csv", _csv(self.rows))
+
+    def finish(self, payload: dict, extra: dict) -> dict:
+        """Wait for the evaluations under way, evaluate the final policy, write the last checkpoint and model.pt."""
+        self.collect_evaluations(wait=True)
+        self.evaluator.submit(payload, self.step, self.episode)
+        (step, episode, final), = self.evaluator.poll(wait=True)
+        self.rows.append(evaluation_row(step, episode, final))
+        self.evaluator.close()
+        self.save({**payload, **extra})
+        checkpoint.save(self.out / "model.pt", payload)
+        return {"step": self.step, "episode": self.episode, "final_eval": final}
+
+
+def crossed(before: int, after: int, every: int) -> int:
+    """How many multiples of `every` lie in (before, after]: events due when a counter moves on."""
+    return after // every - before // every
+
+
+def _copy_state(module: torch.nn.Module) -> dict:
+    """A snapshot of the weights, safe to queue while training changes them."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _spaces(cfg: TrainConfig) -> tuple[int, int]:
+    """Observation size and number of actions of the env, read from one built here."""
+    env = shieldopt.make_env(cfg.mode)
+    try:
+        return int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+    finally:
+        env.close()
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    """Train `cfg.algo`; returns the step and episode counters and the final evaluation."""
+    if cfg.workers > 1:
+        torch.set_num_threads(1)  # the cores belong to the env workers; the learner's matrices are small
     if cfg.algo in SB3_ALGOS:
         return train_sb3(cfg, resume, progress)
     if cfg.algo == "acktr":
         return train_acktr(cfg, resume, progress)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(cfg.seed)
-    env = make(cfg)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    model = SACD(obs_dim, env.action_space.n, cfg.sacd)
-    buffer = ReplayBuffer(cfg.sacd.buffer_size, obs_dim)
-    rng = np.random.default_rng(cfg.seed)
-    ckpt_path = out / "checkpoint.pt"
+    return train_sacd(cfg, resume, progress)
 
-    def restore(state: dict) -> None:
-        for name in ("q_opt", "pi_opt", "alpha_opt"):
-            getattr(model, name).load_state_dict(state[name])
-        buffer.load_state_dict(state["buffer"])
-        rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
 
-    step, episode, rows = _start(cfg, ckpt_path, resume, model, restore)
-
-    def save_checkpoint() -> None:
-        checkpoint.save(ckpt_path, {
-            **_policy_payload(model, cfg, obs_dim), "q_opt": model.q_opt.state_dict(),
-            "pi_opt": model.pi_opt.state_dict(), "alpha_opt": model.alpha_opt.state_dict(),
-            "buffer": buffer.state_dict(), "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-            "step": step, "episode": episode, "rows": rows})
-        atomic_write_text(out / "metrics.csv", _csv(rows))
-
+def _bar(cfg: TrainConfig, initial: int, progress: bool):
     from tqdm import tqdm
 
-    eval_rng = np.random.default_rng(0)
-
-    def greedy(o):
-        return model.act(o.ravel(), eval_rng, deterministic=True)
-
-    bar = tqdm(total=cfg.steps, initial=step, desc=f"train {cfg.algo} {cfg.shield} {cfg.mode}", unit="step",
-               disable=None if progress else True)
-    log = EpisodeLog(rows)
-    obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-    while step < cfg.steps:
-        if step < cfg.sacd.start_steps:
-            action = int(rng.integers(env.action_space.n))
-        else:
-            action = model.act(obs.ravel(), rng)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        executed = info["shield"]["executed"] if "shield" in info else action  # Algorithm 1, line 19
-        buffer.add(obs.ravel(), executed, reward, next_obs.ravel(), terminated)
-        obs = next_obs
-        step += 1
-        bar.update(1)
-        log.add(reward, info)
-        if step >= cfg.sacd.start_steps and step % cfg.sacd.update_every == 0 and buffer.size >= cfg.sacd.batch_size:
-            model.update(buffer.sample(cfg.sacd.batch_size, rng))
-        if step % cfg.sacd.target_update_every == 0:
-            model.hard_update()
-        if terminated or truncated:
-            episode += 1
-            log.close(step, episode, info)
-            if episode % cfg.eval_every_episodes == 0:
-                log.evaluation(step, episode, evaluate(greedy, cfg, cfg.eval_episodes))
-            obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint()
-    bar.close()
-    final = evaluate(greedy, cfg, cfg.eval_episodes)
-    log.evaluation(step, episode, final)
-    save_checkpoint()
-    checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
-    return {"step": step, "episode": episode, "final_eval": final}
+    return tqdm(total=cfg.steps, initial=initial, desc=f"train {cfg.algo} {cfg.shield} {cfg.mode}", unit="step",
+                disable=None if progress else True)
 
 
-SB3_ALGOS = ("ppo", "a2c")
+def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
+    run = Run(cfg, resume)
+    torch.manual_seed(cfg.seed)
+    obs_dim, n_actions = _spaces(cfg)
+    model = SACD(obs_dim, n_actions, cfg.sacd)
+    buffer = ReplayBuffer(cfg.sacd.buffer_size, obs_dim)
+    rng = np.random.default_rng(cfg.seed)
+    if (weights := run.initial_weights()) is not None:
+        model.load_state_dict(weights)
+    if run.state:
+        for name in ("q_opt", "pi_opt", "alpha_opt"):
+            getattr(model, name).load_state_dict(run.state[name])
+        buffer.load_state_dict(run.state["buffer"])
+        rng.bit_generator.state = run.state["rng"]
+        torch.set_rng_state(run.state["torch_rng"])
+    run.write_config({})
+
+    def payload() -> dict:
+        return {"algo": "sacd", "obs_dim": obs_dim, "n_actions": n_actions, "config": _jsonable(cfg),
+                "model": _copy_state(model)}
+
+    envs = EnvWorkers(cfg.spec, cfg.workers, cfg.seed, run.worker_episodes(), processes=cfg.workers > 1)
+
+    run.resubmit_pending()
+    bar = _bar(cfg, run.step, progress)
+    s = cfg.sacd
+    try:
+        obs = envs.reset().reshape(cfg.workers, -1)
+        while run.step < cfg.steps:
+            k = min(cfg.workers, cfg.steps - run.step)  # the last round may step fewer workers
+            if run.step < s.start_steps:
+                actions = rng.integers(n_actions, size=k)
+            else:
+                actions = model.act_batch(obs[:k], rng)
+            envs.step_async(actions)
+            # The gradient steps due in this round run while the workers simulate it.
+            before, after = run.step, run.step + k
+            if after >= s.start_steps and buffer.size >= s.batch_size:
+                for _ in range(crossed(before, after, s.update_every) * s.gradient_steps):
+                    model.update(buffer.sample(s.batch_size, rng))
+            steps: list[Step] = envs.step_wait()
+            for w, st in enumerate(steps):
+                executed = st.info["shield"]["executed"] if "shield" in st.info else int(actions[w])  # Alg. 1, l. 19
+                buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated)
+                run.step += 1
+                run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
+                obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
+            if crossed(before, after, s.target_update_every):
+                model.hard_update()
+            bar.update(k)
+            run.collect_evaluations()
+            if crossed(before, after, cfg.checkpoint_every):
+                run.save({**payload(), **_sacd_extra(model, buffer, rng, envs)})
+        bar.close()
+        return run.finish(payload(), _sacd_extra(model, buffer, rng, envs))
+    finally:
+        envs.close()
+        run.evaluator.close()
 
 
-def sb3_class(algo: str):
-    import stable_baselines3
+def _sacd_extra(model: SACD, buffer: ReplayBuffer, rng: np.random.Generator, envs: EnvWorkers) -> dict:
+    return {"q_opt": model.q_opt.state_dict(), "pi_opt": model.pi_opt.state_dict(),
+            "alpha_opt": model.alpha_opt.state_dict(), "buffer": buffer.state_dict(),
+            "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(), "worker_episodes": envs.episodes()}
 
-    return {"ppo": stable_baselines3.PPO, "a2c": stable_baselines3.A2C}[algo]
+
+@dataclass(frozen=True)
+class _SB3Env:
+    """Picklable thunk for SB3's SubprocVecEnv: env, shield and seed stream built in the worker."""
+
+    spec: EnvSpec
+    seed: int
+    worker: int
+    workers: int
+    episode: int
+
+    def __call__(self):
+        return SeededEpisodes(self.spec.make(), "train", self.spec.mode, self.seed, self.worker, self.workers,
+                              self.episode, ignore_given_seeds=True)
+
+
+def _ppo_kwargs(cfg: TrainConfig) -> dict:
+    """PPO keeps SB3's rollout of 2048 transitions in all (split over the workers) and minibatches of 64."""
+    if cfg.algo != "ppo":
+        return {}
+    per_env = max(1, min(2048, cfg.steps) // cfg.workers)
+    return {"n_steps": per_env, "batch_size": min(64, per_env * cfg.workers)}
 
 
 def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
-    """PPO or A2C from Stable-Baselines3, through the same env and shield wrapper, with the same logs."""
+    """PPO or A2C from Stable-Baselines3 on `cfg.workers` envs (SubprocVecEnv), with the same logs."""
     from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env = make(cfg)
-    env.reset(seed=cfg.seed * 1_000_000)
+    run = Run(cfg, resume)
+    episodes = run.worker_episodes() or [0] * cfg.workers
+    if len(episodes) != cfg.workers:
+        raise ValueError(f"the checkpoint has {len(episodes)} workers' episode counters, not {cfg.workers}: "
+                         f"resume with --workers {len(episodes)}")
+    thunks = [_SB3Env(cfg.spec, cfg.seed, w, cfg.workers, episodes[w]) for w in range(cfg.workers)]
+    env = SubprocVecEnv(thunks, start_method="spawn") if cfg.workers > 1 else DummyVecEnv(thunks)
     cls = sb3_class(cfg.algo)
-    ckpt_path = out / "checkpoint.pt"
-    state = {"step": 0, "episode": 0, "rows": []}
-    if resume and ckpt_path.exists():
-        saved = checkpoint.load(ckpt_path)
-        model = cls.load(io.BytesIO(saved["sb3_zip"]), env=env, device="cpu")
-        state = {k: saved[k] for k in state}
-        model.num_timesteps = state["step"]
-    else:
-        kwargs = {"n_steps": min(2048, cfg.steps), "batch_size": min(64, cfg.steps)} if cfg.algo == "ppo" else {}
-        model = cls("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **kwargs)
-        if cfg.init_from:
-            model.set_parameters(io.BytesIO(checkpoint.load(cfg.init_from)["sb3_zip"]), device="cpu")
-    atomic_write_json(out / "config.json", {**_jsonable(cfg), "resumed_at_step": state["step"] if resume else None})
+    try:
+        if run.state:
+            model = cls.load(io.BytesIO(run.state["sb3_zip"]), env=env, device="cpu")
+            model.num_timesteps = run.step
+        else:
+            model = cls("MlpPolicy", env, seed=cfg.seed, device="cpu", verbose=0, **_ppo_kwargs(cfg))
+            if cfg.init_from:
+                model.set_parameters(io.BytesIO(checkpoint.load(cfg.init_from)["sb3_zip"]), device="cpu")
+        run.write_config({"sb3_kwargs": _ppo_kwargs(cfg)})
 
-    def greedy(o):
-        return int(model.predict(o, deterministic=True)[0])
+        def payload() -> dict:
+            buf = io.BytesIO()
+            model.save(buf)
+            return {"algo": cfg.algo, "config": _jsonable(cfg), "sb3_zip": buf.getvalue()}
 
-    def payload() -> dict:
-        buf = io.BytesIO()
-        model.save(buf)
-        return {"algo": cfg.algo, "config": _jsonable(cfg), "sb3_zip": buf.getvalue()}
+        def save() -> None:
+            run.save({**payload(), "worker_episodes": env.get_attr("episode")})
 
-    def save_checkpoint() -> None:
-        checkpoint.save(ckpt_path, {**payload(), **state})
-        atomic_write_text(out / "metrics.csv", _csv(state["rows"]))
+        class Logger(BaseCallback):
+            def _on_step(self) -> bool:
+                before = run.step
+                for w, (info, done, reward) in enumerate(zip(self.locals["infos"], self.locals["dones"],
+                                                             self.locals["rewards"])):
+                    run.step += 1
+                    run.on_transition(w, float(reward), bool(done), info, payload)
+                run.collect_evaluations()
+                if crossed(before, run.step, cfg.checkpoint_every):
+                    save()
+                return run.step < cfg.steps
 
-    log = EpisodeLog(state["rows"])
-
-    class Logger(BaseCallback):
-        def _on_step(self) -> bool:
-            info, done, reward = self.locals["infos"][0], self.locals["dones"][0], self.locals["rewards"][0]
-            state["step"] += 1
-            log.add(reward, info)
-            if done:
-                state["episode"] += 1
-                log.close(state["step"], state["episode"], info)
-                if state["episode"] % cfg.eval_every_episodes == 0:
-                    log.evaluation(state["step"], state["episode"], evaluate(greedy, cfg, cfg.eval_episodes))
-            if state["step"] % cfg.checkpoint_every == 0:
-                save_checkpoint()
-            return True
-
-    remaining = cfg.steps - state["step"]
-    if remaining > 0:
-        model.learn(total_timesteps=remaining, reset_num_timesteps=False, callback=Logger(),
-                    progress_bar=False)
-    final = evaluate(greedy, cfg, cfg.eval_episodes)
-    log.evaluation(state["step"], state["episode"], final)
-    save_checkpoint()
-    checkpoint.save(out / "model.pt", payload())
-    return {"step": state["step"], "episode": state["episode"], "final_eval": final}
+        run.resubmit_pending()
+        if run.step < cfg.steps:
+            model.learn(total_timesteps=cfg.steps - run.step, reset_num_timesteps=False, callback=Logger(),
+                        progress_bar=False)
+        return run.finish(payload(), {"worker_episodes": env.get_attr("episode")})
+    finally:
+        env.close()
+        run.evaluator.close()
 
 
 def train_acktr(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    """ACKTR on rollouts of n_steps per worker: one K-FAC step per round of all workers."""
+    run = Run(cfg, resume)
     torch.manual_seed(cfg.seed)
-    env = make(cfg)
-    obs_dim = int(np.prod(env.observation_space.shape))
-    model = ACKTR(obs_dim, env.action_space.n, cfg.acktr)
+    obs_dim, n_actions = _spaces(cfg)
+    model = ACKTR(obs_dim, n_actions, cfg.acktr)
     rng = np.random.default_rng(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
-    ckpt_path = out / "checkpoint.pt"
+    if (weights := run.initial_weights()) is not None:
+        model.load_state_dict(weights)
+    if run.state:
+        model.kfac.load_state_dict(run.state["kfac"])
+        rng.bit_generator.state = run.state["rng"]
+        gen.set_state(run.state["torch_gen"])
+    run.write_config({})
 
-    def restore(state: dict) -> None:
-        model.kfac.load_state_dict(state["kfac"])
-        rng.bit_generator.state = state["rng"]
-        gen.set_state(state["torch_gen"])
+    def payload() -> dict:
+        return {"algo": "acktr", "obs_dim": obs_dim, "n_actions": n_actions, "config": _jsonable(cfg),
+                "model": _copy_state(model)}
 
-    step, episode, rows = _start(cfg, ckpt_path, resume, model, restore)
+    n = cfg.workers
+    envs = EnvWorkers(cfg.spec, n, cfg.seed, run.worker_episodes(), processes=n > 1)
 
-    def save_checkpoint() -> None:
-        checkpoint.save(ckpt_path, {**_policy_payload(model, cfg, obs_dim), "kfac": model.kfac.state_dict(),
-                                    "rng": rng.bit_generator.state,
-                                    "torch_gen": gen.get_state(), "step": step, "episode": episode, "rows": rows})
-        atomic_write_text(out / "metrics.csv", _csv(rows))
+    def extra() -> dict:
+        return {"kfac": model.kfac.state_dict(), "rng": rng.bit_generator.state, "torch_gen": gen.get_state(),
+                "worker_episodes": envs.episodes()}
 
-    eval_rng = np.random.default_rng(0)
-
-    def greedy(o):
-        return model.act(o.ravel(), eval_rng, deterministic=True)
-
-    log = EpisodeLog(rows)
-    obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-    while step < cfg.steps:
-        batch = {"obs": [], "actions": [], "rewards": [], "dones": []}
-        for _ in range(min(cfg.acktr.n_steps, cfg.steps - step)):
-            action = model.act(obs.ravel(), rng)
-            next_obs, reward, terminated, truncated, info = env.step(action)
-            batch["obs"].append(obs.ravel())
-            batch["actions"].append(info["shield"]["executed"] if "shield" in info else action)
-            batch["rewards"].append(reward)
-            # A truncated episode is cut, not ended: bootstrap from its last state.
-            batch["dones"].append(float(terminated))
-            step += 1
-            log.add(reward, info)
-            obs = next_obs
-            if terminated or truncated:
-                episode += 1
-                log.close(step, episode, info)
-                if episode % cfg.eval_every_episodes == 0:
-                    log.evaluation(step, episode, evaluate(greedy, cfg, cfg.eval_episodes))
-                obs, _ = env.reset(seed=cfg.seed * 1_000_000 + episode)
-                if truncated:
-                    batch["dones"][-1] = 0.0
-                break
-            if step % cfg.checkpoint_every == 0:
-                save_checkpoint()
-        last_value = 0.0 if batch["dones"][-1] else model.value(obs.ravel())
-        model.update(batch["obs"], batch["actions"], np.array(batch["rewards"], np.float32),
-                     np.array(batch["dones"], np.float32), last_value, gen)
-        if step % cfg.checkpoint_every == 0:
-            save_checkpoint()
-    final = evaluate(greedy, cfg, cfg.eval_episodes)
-    log.evaluation(step, episode, final)
-    save_checkpoint()
-    checkpoint.save(out / "model.pt", _policy_payload(model, cfg, obs_dim))
-    return {"step": step, "episode": episode, "final_eval": final}
+    run.resubmit_pending()
+    bar = _bar(cfg, run.step, progress)
+    try:
+        obs = envs.reset().reshape(n, -1)
+        while run.step < cfg.steps:  # every round steps all workers: the total rounds up to a multiple of n
+            before = run.step
+            batch = {"obs": [], "actions": [], "rewards": [], "dones": []}
+            for _ in range(min(cfg.acktr.n_steps, -(-(cfg.steps - run.step) // n))):
+                actions = model.act_batch(obs, rng)
+                envs.step_async(actions)
+                steps = envs.step_wait()
+                batch["obs"].append(obs.copy())
+                batch["actions"].append([st.info["shield"]["executed"] if "shield" in st.info else int(a)
+                                         for st, a in zip(steps, actions)])
+                rewards, dones = [], []
+                for w, st in enumerate(steps):
+                    reward = st.reward
+                    if st.truncated and not st.terminated:  # a cut episode: bootstrap from its last state
+                        reward += cfg.acktr.gamma * float(model.value(st.obs.reshape(-1)))
+                    rewards.append(reward)
+                    dones.append(float(st.terminated or st.truncated))
+                    run.step += 1
+                    run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
+                    obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
+                batch["rewards"].append(rewards)
+                batch["dones"].append(dones)
+            last = model.values(obs) * (1.0 - np.asarray(batch["dones"][-1], np.float32))
+            model.update(np.stack(batch["obs"]), np.array(batch["actions"]), np.array(batch["rewards"], np.float32),
+                         np.array(batch["dones"], np.float32), last, gen)
+            bar.update(run.step - before)
+            run.collect_evaluations()
+            if crossed(before, run.step, cfg.checkpoint_every):
+                run.save({**payload(), **extra()})
+        bar.close()
+        return run.finish(payload(), extra())
+    finally:
+        envs.close()
+        run.evaluator.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -378,22 +469,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="run folder")
     p.add_argument("--init-from", help="checkpoint to start from (curriculum)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    p.add_argument("--workers", type=int, default=TrainConfig.workers,
+                   help="env processes (default 2, one per core); 1 steps the env in this process")
+    p.add_argument("--eval-inline", action="store_true", help="evaluate in this process, pausing training")
     p.add_argument("--eval-every-episodes", type=int, default=50)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000)
-    p.add_argument("--start-steps", type=int, default=SACDConfig.start_steps)
+    p.add_argument("--paper-settings", action="store_true",
+                   help="SAC-Discrete's update cost as in the paper's Table II (batch 256 every 4 steps)")
+    p.add_argument("--batch-size", type=int, help=f"SAC-Discrete minibatch (default {SACDConfig.batch_size})")
+    p.add_argument("--update-every", type=int, help=f"env steps between updates (default {SACDConfig.update_every})")
+    p.add_argument("--gradient-steps", type=int, help=f"gradient steps per update (default {SACDConfig.gradient_steps})")
+    p.add_argument("--start-steps", type=int, help=f"uniform-random steps first (default {SACDConfig.start_steps})")
     p.add_argument("--target-entropy-ratio", type=float, default=SACDConfig.target_entropy_ratio)
     return p
+
+
+def sacd_config(args: argparse.Namespace) -> SACDConfig:
+    """The paper's preset or the default, then every knob given on the command line."""
+    base = PAPER if args.paper_settings else SACDConfig()
+    knobs = {k: getattr(args, k) for k in ("batch_size", "update_every", "gradient_steps", "start_steps")
+             if getattr(args, k) is not None}
+    return replace(base, target_entropy_ratio=args.target_entropy_ratio, **knobs)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        sacd = replace(SACDConfig(), start_steps=args.start_steps, target_entropy_ratio=args.target_entropy_ratio)
         cfg = TrainConfig(algo=args.algo, shield=args.shield, horizon=args.horizon, mode=args.mode,
                           steps=args.steps, seed=args.seed, out=args.out, init_from=args.init_from,
                           eval_every_episodes=args.eval_every_episodes, eval_episodes=args.eval_episodes,
-                          checkpoint_every=args.checkpoint_every, sacd=sacd)
+                          checkpoint_every=args.checkpoint_every, workers=args.workers,
+                          eval_in_worker=not args.eval_inline, sacd=sacd_config(args))
         result = train(cfg, resume=args.resume)
     except (ValueError, OSError) as exc:
         print(f"agents.train: error: {exc}", file=sys.stderr)
