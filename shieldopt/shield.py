@@ -512,7 +512,6 @@ class Shield:
         plan = self._plan
         shift = plan.steps_since(env, spec.steps_per_action) if plan is not None else None
         if shift is None:  # nothing to fall back on: the episode's first decision, or another road
-            self._plan = None
             return self._decide(step, snap.digest, proposed, fallback, candidates, start,
                                 reason="no candidate is certified and no plan is remembered; braking at a_min")
         u = plan.corrections_after(shift, float(snap.z0[3]), snap.ego_targets[IDLE][0], spec)

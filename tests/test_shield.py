@@ -90,6 +90,8 @@ def test_a_decision_does_not_depend_on_the_ones_before_it():
     # OSQP keeps its step size rho fixed (an adapted rho would carry over to the next solve) and
     # every first solve starts from the same guess: a shield that has decided other states decides
     # each state as a fresh one does. With rho adaptation on, 27 of these 60 decisions differ.
+    # The remembered plan, the one thing a decision carries to the next, is for its own road
+    # only: these copies never fall back on it (test_backup_plan).
     env = shieldopt.make_env("hard", seed=3)
     env.reset()
     rng = np.random.default_rng(3)
@@ -284,9 +286,15 @@ def test_wrapper_puts_a_json_certificate_in_info():
 def test_other_horizons_certify(horizon):
     env = ShieldWrapper(shieldopt.make_env("hard", seed=1), Shield("optimisation", horizon))
     env.reset()
+    certified = []
     for _ in range(5):
         _, _, _, _, info = env.step(FASTER)
-        assert info["shield"]["horizon"] == horizon and len(info["shield"]["correction"]) == horizon
+        cert = info["shield"]
+        assert cert["horizon"] == horizon and len(cert["correction"]) == horizon
+        if cert["certified"]:
+            assert cert["margin"] >= cert["d_min"] and len(cert["plan"]["correction"]) == horizon
+            certified.append(cert["outcome"] == "certified")
+    assert sum(certified) >= 4  # fresh certificates, not only backups
 
 
 def test_sb3_trains_through_the_wrapper_unchanged():
