@@ -1,9 +1,13 @@
-"""Benchmark of the scenario: fast vs highway-env observation, and env steps/s per mode.
+"""Benchmark of the scenario: fast vs stock simulation, fast vs highway-env observation, env steps/s per mode.
 
-    python benchmarks/bench_env.py [--states N] [--steps N] [--json] [--out FILE]
+    python benchmarks/bench_env.py [--states N] [--steps N] [--sim-steps N] [--json] [--out FILE]
 
-Both observations are timed on the same states, alternating which goes first,
-and compared element-wise. Step rates use a random policy and exclude resets.
+Simulation: a fast-path env and a stock-path env (`fast_simulation`) from the same
+seed take the same random actions in lockstep, so both step from the same states;
+each step is timed, alternating which path goes first, and every vehicle's
+position, speed and heading are compared after it. Observations are timed on the
+same states the same way and compared element-wise. Step rates use a random
+policy and exclude resets.
 """
 
 from __future__ import annotations
@@ -51,6 +55,46 @@ def bench_observation(n_states: int, seed: int) -> dict:
     }
 
 
+def _vehicle_states(env) -> np.ndarray:
+    return np.array([[*v.position, v.speed, v.heading] for v in env.unwrapped.road.vehicles])
+
+
+def bench_simulation(n_steps: int, seed: int) -> dict:
+    """Both simulation paths on the same states, per mode: step time (p50, mean) and the largest difference."""
+    out = {}
+    for mode in sorted(shieldopt.MODES):
+        envs = {fast: shieldopt.make_env(mode, seed=seed, fast_simulation=fast) for fast in (True, False)}
+        times = {True: [], False: []}
+        rng = np.random.default_rng(seed)
+        for env in envs.values():
+            env.reset()
+        max_diff, flags_differ, episodes = 0.0, 0, 1
+        for i in range(n_steps):
+            action = int(rng.integers(5))
+            results = {}
+            for fast in ((True, False) if i % 2 == 0 else (False, True)):
+                t0 = time.perf_counter()
+                results[fast] = envs[fast].step(action)
+                times[fast].append((time.perf_counter() - t0) * 1e3)
+            a, b = (_vehicle_states(envs[fast]) for fast in (True, False))
+            max_diff = max(max_diff, float(np.max(np.abs(a - b))))
+            crashed = [[v.crashed for v in envs[fast].unwrapped.road.vehicles] for fast in (True, False)]
+            flags_differ += crashed[0] != crashed[1] or results[True][2:4] != results[False][2:4]
+            if results[True][2] or results[True][3]:
+                for env in envs.values():
+                    env.reset()
+                episodes += 1
+        fast_p50, stock_p50 = float(np.median(times[True])), float(np.median(times[False]))
+        out[mode] = {
+            "steps": n_steps, "episodes": episodes,
+            "fast_step_ms_p50": fast_p50, "stock_step_ms_p50": stock_p50,
+            "speedup_p50": stock_p50 / fast_p50,
+            "speedup_mean": float(np.mean(times[False]) / np.mean(times[True])),
+            "max_abs_state_diff": max_diff, "steps_with_different_flags": int(flags_differ),
+        }
+    return out
+
+
 def bench_steps(n_steps: int, seed: int) -> dict:
     out = {}
     for mode in sorted(shieldopt.MODES):
@@ -73,12 +117,14 @@ def bench_steps(n_steps: int, seed: int) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=1500, help="states for the observation comparison")
-    parser.add_argument("--steps", type=int, default=1000, help="env steps per mode")
+    parser.add_argument("--steps", type=int, default=1000, help="env steps per mode (default path)")
+    parser.add_argument("--sim-steps", type=int, default=600, help="lockstep env steps per mode, fast vs stock")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--out", type=Path, help="also write the JSON here")
     args = parser.parse_args(argv)
     result = {
+        "simulation": bench_simulation(args.sim_steps, args.seed),
         "observation": bench_observation(args.states, args.seed),
         "env_steps": bench_steps(args.steps, args.seed),
         "provenance": provenance(),
@@ -88,6 +134,10 @@ def main(argv=None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
+        for mode, s in result["simulation"].items():
+            print(f"simulation {mode:>6}: fast {s['fast_step_ms_p50']:.2f} ms, stock {s['stock_step_ms_p50']:.2f} ms "
+                  f"(p50), speed-up {s['speedup_p50']:.2f}x, max |diff| {s['max_abs_state_diff']:.1e}, "
+                  f"{s['steps_with_different_flags']} steps with other flags")
         o = result["observation"]
         print(f"observation: fast {o['fast_ms_p50']:.3f} ms, highway-env {o['highway_env_ms_p50']:.3f} ms "
               f"(p50), speed-up {o['speedup_p50']:.1f}x, max |diff| {o['max_abs_diff']:.2e} over {o['states']} states")
