@@ -114,6 +114,9 @@ SETTINGS: dict[str, Setting] = {
                               "a dict of [min, max] for x, y, vx, vy"),
     "fast_observation": Setting(True, "use the pandas-free observation (same values)", _is_bool,
                                 "true or false"),
+    "drivers": Setting("nominal", "HDV parameters: highway-env's defaults, or drawn per vehicle from "
+                       "shieldopt.traffic.DRIVER_FAMILY at spawn", lambda v: v in scenario.DRIVER_KINDS,
+                       f"one of {list(scenario.DRIVER_KINDS)}"),
     "fast_simulation": Setting(True, "simulate with shieldopt.fastsim's float physics (the same episodes)",
                                _is_bool, "true or false"),
     "connected_leaders": Setting(True, "IDM sees leaders on the connected lane segment", _is_bool,

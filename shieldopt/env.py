@@ -15,7 +15,7 @@ from shieldopt import config as cfg
 from shieldopt import scenario
 from shieldopt.observation import FastKinematicObservation
 from shieldopt.road import build_road
-from shieldopt.traffic import FastMergeEgo, FastMergeHDV, MergeEgo, MergeHDV, spawn_vehicles
+from shieldopt.traffic import FastMergeEgo, FastMergeHDV, MergeEgo, MergeHDV, sample_drivers, spawn_vehicles
 
 HEADWAY_FLOOR = 0.1  # [m] keeps log(d_head / (t_h v)) finite when vehicles touch
 LATERAL_MARGIN = 0.5  # [m] added to the half-widths when deciding that two vehicles overlap laterally
@@ -114,6 +114,8 @@ class MergeEnv(AbstractEnv):
                                       hdv_class=FastMergeHDV if fast else MergeHDV)
         for v in self.road.vehicles[1:]:
             v.retry_stopped_merge = c["retry_stopped_merge"]
+        if c["drivers"] == "family":  # drawn after the spawn, so a seed places the same traffic either way
+            sample_drivers(self.road.vehicles[1:], self.np_random)
         self.ego_start_lane = scenario.lane_number(self.vehicle.lane_index)
         self.policy_steps = 0
 

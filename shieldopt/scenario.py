@@ -14,6 +14,7 @@ MODES: dict[str, tuple[int, int]] = {
     "medium": (9, 12),
     "hard": (13, 15),
 }
+DRIVER_KINDS = ("nominal", "family")  # HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3)
 
 # Road segments along x: before, converging, merge, after [m]. 480 m in all.
 SEGMENT_LENGTHS = (150.0, 80.0, 80.0, 170.0)

@@ -128,6 +128,27 @@ HDV_PARAMETERS = {
 """The installed highway-env's IDM/MOBIL parameters, which the HDVs use as they are."""
 
 
+DRIVER_FAMILY = {
+    "TIME_WANTED": (0.5, 2.0),  # IDM time headway T [s]
+    "DISTANCE_WANTED": (7.0, 15.0),  # IDM standstill distance, centre to centre (bumper gap + 5 m) [m]
+    "COMFORT_ACC_MAX": (1.0, 4.0),  # IDM maximum acceleration a [m/s²]
+    "COMFORT_ACC_MIN": (-6.0, -1.0),  # minus IDM's comfortable deceleration b [m/s²]
+    "POLITENESS": (0.0, 1.0),  # MOBIL politeness []
+    "LANE_CHANGE_MIN_ACC_GAIN": (0.0, 0.3),  # MOBIL's minimum acceleration gain [m/s²]
+    "LANE_CHANGE_MAX_BRAKING_IMPOSED": (1.0, 5.0),  # MOBIL's safety limit on the new follower's braking [m/s²]
+    "LANE_CHANGE_DELAY": (0.5, 1.5),  # time between MOBIL evaluations [s]
+    "target_speed": (22.0, 30.0),  # desired speed, capped by the lane's speed limit [m/s]
+}
+"""SPEC §6.3's family of human drivers: each HDV's parameters are drawn uniformly and independently
+from these ranges (`drivers="family"`). Every HDV keeps highway-env's physical limit ACC_MAX."""
+
+def sample_drivers(hdvs, rng: np.random.Generator) -> None:
+    """Give each HDV its own parameters from DRIVER_FAMILY, in spawn order, from `rng`."""
+    for vehicle in hdvs:
+        for name, (lo, hi) in DRIVER_FAMILY.items():
+            setattr(vehicle, name, float(rng.uniform(lo, hi)))
+
+
 def spawn_slots(network, spacing: float, first: float = 5.0) -> dict[int, list[tuple[tuple, float]]]:
     """Candidate starting points per lane number, `spacing` apart: (lane index, longitudinal).
 

@@ -48,9 +48,10 @@ def _policy(name: str, rng: np.random.Generator) -> int:
             "lanes": lambda: int(rng.choice([0, 2, 1]))}[name]()
 
 
-def run_lockstep(mode: str, seed: int, policy: str, episodes: int = 1, shield: str | None = None) -> dict:
+def run_lockstep(mode: str, seed: int, policy: str, episodes: int = 1, shield: str | None = None,
+                 **config) -> dict:
     """Run fast and stock envs side by side; return the largest state difference and what the episodes held."""
-    pair = [shieldopt.make_env(mode, seed=seed, fast_simulation=fast) for fast in (True, False)]
+    pair = [shieldopt.make_env(mode, seed=seed, fast_simulation=fast, **config) for fast in (True, False)]
     if shield is not None:
         pair = [ShieldWrapper(env, Shield(shield, 7)) for env in pair]
     rng = np.random.default_rng(seed)
@@ -150,6 +151,10 @@ def test_pair_filter_never_skips_what_highway_env_would_flag():
 def test_fast_and_stock_episodes_are_identical(mode):
     seen = run_lockstep(mode, seed=11, policy="random")
     assert seen["steps"] > 0 and seen["worst"] <= TOLERANCE
+
+
+def test_fast_and_stock_episodes_are_identical_with_family_drivers():
+    assert run_lockstep("hard", seed=12, policy="lanes", drivers="family")["steps"] > 0
 
 
 @pytest.mark.slow
