@@ -39,6 +39,7 @@ class Frame:
     proposed: int | None
     margin: float | None
     certified: bool
+    outcome: str  # the certificate's: "certified", "backup", "dead_end" or "uncertified"
     intervened: bool
     braking: float | None
     correction: float
@@ -49,8 +50,9 @@ def candidate_rollouts(shield, env, decision) -> list[tuple[int, np.ndarray, tup
 
     The shield's Decision carries each evaluated candidate's correction, not its roll-out,
     so the roll-outs are made again through the shield's predictor at those corrections
-    (the braking plan for an uncertified fallback, which brakes at a_min). Actions the
-    shield did not evaluate (it stops at a certified proposal) are drawn at u = 0.
+    (the executed one at the certificate's plan, which may be a backup plan, or at the
+    braking plan of a fallback that brakes at a_min). Actions the shield did not
+    evaluate (it stops at a certified proposal) are drawn at u = 0.
     """
     from shieldopt.model import braking_plan
     from shieldopt.predictor import StateError
@@ -70,6 +72,8 @@ def candidate_rollouts(shield, env, decision) -> list[tuple[int, np.ndarray, tup
     if decision.braking is not None:  # the fallback brakes at a_min whatever its correction says
         u[:, cert.executed] = braking_plan(float(snap.z0[3]), snap.ego_targets[cert.executed][0],
                                            decision.braking, shield.predictor.spec)
+    elif len(cert.correction) == horizon:  # the executed plan's own, a backup plan's included
+        u[:, cert.executed] = cert.correction
     preds = shield.predictor.predict(snap, actions, u)
     out = []
     for a, pred in zip(actions, preds):
@@ -118,9 +122,12 @@ def draw_frame(image: np.ndarray, surface, frame: Frame | None, marks: list[tupl
         if frame.executed is None:
             status, colour = "no shield", (235, 235, 235)
         elif frame.certified:
-            status, colour = f"certified margin {frame.margin:.2f} m", CERTIFIED
+            backup = ", the last plan continued" if frame.outcome == "backup" else ""
+            status, colour = f"certified margin {frame.margin:.2f} m{backup}", CERTIFIED
+        elif frame.braking is not None:
+            status, colour = f"no certificate ({frame.outcome}): braking at {frame.braking:.0f} m/s^2", UNCERTIFIED
         else:
-            status, colour = f"no certificate: braking at {frame.braking:.0f} m/s^2", UNCERTIFIED
+            status, colour = f"no certificate ({frame.outcome})", UNCERTIFIED
         text = status
         if frame.executed is not None:
             text += f"   proposed {ACTIONS[frame.proposed]}, executed {ACTIONS[frame.executed]}"
@@ -182,7 +189,7 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
             snapshot_frame(base_env, Frame(
                 step=cert.step, rollouts=candidate_rollouts(the_shield, base_env, decision),
                 executed=cert.executed, proposed=cert.proposed, margin=cert.margin, certified=cert.certified,
-                intervened=cert.intervened, braking=decision.braking, correction=decision.correction))
+                outcome=getattr(cert, "outcome", "certified" if cert.certified else "uncertified"), intervened=cert.intervened, braking=decision.braking, correction=decision.correction))
 
         env = ShieldWrapper(env, the_shield, on_decision=on_decision)
     rng = np.random.default_rng(seed)
@@ -192,7 +199,7 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
         if not np.isfinite(obs).all():
             raise ValueError(f"the observation at step {steps} has NaN or infinite entries")
         if shield == "none":
-            snapshot_frame(env, Frame(steps, [], None, None, None, False, False, None, 0.0))
+            snapshot_frame(env, Frame(steps, [], None, None, None, False, "unshielded", False, None, 0.0))
         obs, _, terminated, truncated, info = env.step(drive(env, rng, obs))
         steps += 1
         done = terminated or truncated

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shieldopt import make_env
+from shieldopt import make_env, seeds
 from shieldopt.collisions import classify_collision
 from shieldopt.drivers import POLICIES, Policy
 from shieldopt.io import atomic_write_json, publish
@@ -88,9 +88,9 @@ def load_policy(spec: str) -> Policy:
 
 
 def episode_seeds(seed: int, mode: str, episodes: int) -> list[int]:
-    """The fixed, recorded list of reset seeds for one mode."""
-    offset = sorted(MODES).index(mode) * 100_000
-    return [seed * 1_000_000 + offset + i for i in range(episodes)]
+    """The fixed, recorded list of reset seeds for one mode: verify's own stream (`shieldopt.seeds`),
+    so that a verify run never replays a training, evaluation or test episode."""
+    return seeds.episode_seeds("verify", mode, seed, episodes)
 
 
 class _Recorder:
@@ -151,11 +151,11 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         shield = Shield(cfg.shield, cfg.horizon)
         rec.lateral_margin = shield.settings.lateral_margin
         env = ShieldWrapper(env, shield, on_decision=rec.on_decision)
-    seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
+    reset_seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
     rec.mode, rec.decisions = mode, []
     speeds, lengths, crashes, successes, hdv = [], [], 0, 0, 0
     types: dict[str, int] = {}
-    for episode, seed in enumerate(seeds):
+    for episode, seed in enumerate(reset_seeds):
         rec.episode, rec.seed = episode, seed
         rng = np.random.default_rng(seed)
         obs, _ = env.reset(seed=seed)
@@ -184,7 +184,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     n = cfg.episodes
     lo, hi = wilson_interval(crashes, n)
     return {
-        "episodes": n, "episode_seeds": seeds,
+        "episodes": n, "episode_seeds": reset_seeds, "seed_stream": seeds.describe("verify", mode, cfg.seed),
         "collisions": crashes, "collision_rate": crashes / n, "collision_ci95": [lo, hi],
         "collision_types": types,
         "avg_speed": float(np.mean(speeds)) if speeds else None,

@@ -38,7 +38,9 @@ def test_verify_json_shape_and_files(tmp_path, capsys):
     assert len(lines) == summary["modes"]["easy"]["decisions"] > 0
     row = json.loads(lines[0])
     assert {"proposed", "executed", "intervened", "certified", "margin", "candidates", "solve_ms", "recheck"} <= set(row)
-    assert json.loads((tmp_path / "summary.json").read_text())["modes"]["easy"]["episodes"] == 1
+    easy = json.loads((tmp_path / "summary.json").read_text())["modes"]["easy"]
+    assert easy["episodes"] == 1
+    assert easy["seed_stream"]["purpose"] == "verify" and easy["seed_stream"]["first"] == easy["episode_seeds"][0]
 
 
 @pytest.mark.slow  # runs git
@@ -105,6 +107,15 @@ def test_a_nan_observation_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch,
     monkeypatch.setattr(verify_mod, "make_env", lambda mode: _NaNAfter(shieldopt.make_env(mode)))
     assert main(["verify", "--mode", "easy", "--episodes", "1", "--policy", policy, "--out", str(tmp_path)]) == 2
     assert "NaN" in one_error_line(capsys)
+
+
+def test_verify_episodes_are_their_own_seed_stream():
+    from shieldopt import seeds
+
+    others = {s for purpose in ("train", "eval", "test") for mode in seeds.MODES for base in range(10)
+              for s in seeds.episode_seeds(purpose, mode, base, 2000)}
+    mine = [s for mode in seeds.MODES for base in range(10) for s in verify_mod.episode_seeds(base, mode, 200)]
+    assert len(set(mine)) == len(mine) and not others & set(mine)
 
 
 def test_recheck_refutes_an_inflated_claim_and_accepts_an_honest_one():
