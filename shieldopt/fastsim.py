@@ -302,9 +302,19 @@ class FastRoadMixin:
         for vehicle in self.vehicles:
             vehicle.step(dt)
         others = self.vehicles + self.objects
-        boxes = [_swept_box(o, dt) for o in others]
+        xs = [o.position[0] for o in others]
+        diagonals = [o.diagonal for o in others]
+        boxes: list[tuple | None] = [None] * len(others)
         for i, vehicle in enumerate(self.vehicles):
+            x, diagonal, travel = xs[i], diagonals[i], vehicle.speed * dt
             for j in range(i + 1, len(others)):
+                # highway-env's spherical pre-check skips a pair farther apart than this bound, and
+                # their distance is at least |Δx| (sqrt(Δx²) is |Δx| exactly; Δy² cannot lower it).
+                if abs(xs[j] - x) > (diagonal + diagonals[j]) / 2 + travel:
+                    continue
+                for k in (i, j):
+                    if boxes[k] is None:
+                        boxes[k] = _swept_box(others[k], dt)
                 if _apart(boxes[i], boxes[j]):
                     continue
                 self.collide(vehicle, others[j], dt)
