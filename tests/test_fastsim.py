@@ -153,6 +153,16 @@ def test_fast_and_stock_episodes_are_identical(mode):
     assert seen["steps"] > 0 and seen["worst"] <= TOLERANCE
 
 
+def test_fast_path_renders_the_same_frames():
+    pair = [shieldopt.make_env("hard", seed=1, render_mode="rgb_array", fast_simulation=fast) for fast in (True, False)]
+    for env in pair:
+        env.reset()
+    for _ in range(5):
+        for env in pair:
+            env.step(3)
+    np.testing.assert_array_equal(*(env.render() for env in pair))
+
+
 def test_fast_and_stock_episodes_are_identical_with_family_drivers():
     assert run_lockstep("hard", seed=12, policy="lanes", drivers="family")["steps"] > 0
 
