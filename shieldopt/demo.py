@@ -5,9 +5,10 @@ frame is the state at a decision, before it is executed, with every candidate
 action's predicted ego roll-out over the horizon drawn from the shield's own
 predictor (`Predictor.predict` at the candidate's correction): the executed one
 thick, certified alternatives green, uncertified ones red, candidates the shield
-did not need to evaluate grey. The strip below gives the proposed and executed
-actions and the certified margin; a red cross on the road stays where the shield
-intervened. Any policy of `shieldopt verify` can drive (`rule` is the built-in
+did not need to evaluate grey; outlines mark where the executed roll-out puts the
+ego and its modelled neighbours at the horizon's end. The strip below gives the
+proposed and executed actions and the certified margin; a red border marks a
+decision the shield changed, and a red cross on the road stays where it did. Any policy of `shieldopt verify` can drive (`rule` is the built-in
 rule-based driver), with or without a shield.
 """
 
@@ -27,6 +28,11 @@ RENDER_SCALING = 5.0  # [px/m]
 STRIP = 40  # height of the text strip under the road [px]
 EXECUTED, CERTIFIED, UNCERTIFIED, SKIPPED = (255, 215, 0), (90, 230, 90), (240, 60, 60), (215, 215, 215)
 INTERVENTION = (240, 30, 30)
+NEIGHBOUR = (100, 200, 255)  # highway-env's colour for the other vehicles
+
+
+Rollout = tuple[int, np.ndarray, tuple[int, int, int]]  # (action, (2, M+1) ego x, y [m], colour)
+Ghost = tuple[float, float, float, tuple[int, int, int]]  # a vehicle's predicted pose at the horizon: x, y, heading, colour
 
 
 @dataclass
@@ -34,7 +40,8 @@ class Frame:
     """What one decision frame shows."""
 
     step: int
-    rollouts: list[tuple[int, np.ndarray, tuple[int, int, int]]]  # (action, (2, M+1) ego x, y [m], colour)
+    rollouts: list[Rollout]
+    ghosts: list[Ghost]  # the ego and its modelled neighbours at the end of the executed roll-out
     executed: int | None
     proposed: int | None
     margin: float | None
@@ -45,8 +52,9 @@ class Frame:
     correction: float
 
 
-def candidate_rollouts(shield, env, decision) -> list[tuple[int, np.ndarray, tuple[int, int, int]]]:
-    """Every action's predicted ego path (x, y) from the current state, as the shield predicts it.
+def candidate_rollouts(shield, env, decision) -> tuple[list[Rollout], list[Ghost]]:
+    """Every action's predicted ego path (x, y) from the current state, as the shield predicts it,
+    and where the executed roll-out puts the ego and its modelled neighbours at the horizon.
 
     The shield's Decision carries each evaluated candidate's correction, not its roll-out,
     so the roll-outs are made again through the shield's predictor at those corrections
@@ -60,7 +68,7 @@ def candidate_rollouts(shield, env, decision) -> list[tuple[int, np.ndarray, tup
     try:
         snap = shield.predictor.snapshot(env)
     except StateError:
-        return []
+        return [], []
     cert = decision.certificate
     results = {c.action: c for c in cert.candidates}
     horizon = shield.settings.horizon
@@ -75,11 +83,15 @@ def candidate_rollouts(shield, env, decision) -> list[tuple[int, np.ndarray, tup
     elif len(cert.correction) == horizon:  # the executed plan's own, a backup plan's included
         u[:, cert.executed] = cert.correction
     preds = shield.predictor.predict(snap, actions, u)
-    out = []
+    rollouts = []
     for a, pred in zip(actions, preds):
         colour = SKIPPED if a not in results else CERTIFIED if results[a].certified else UNCERTIFIED
-        out.append((a, np.asarray(pred.traj[0, :2, :]), EXECUTED if a == cert.executed else colour))
-    return out
+        rollouts.append((a, np.asarray(pred.traj[0, :2, :]), EXECUTED if a == cert.executed else colour))
+    end = preds[cert.executed].traj[:, :3, -1]  # x, y, heading of the ego, then of each neighbour
+    moving = preds[cert.executed].moving
+    ghosts = [(*end[0], EXECUTED)] + [(*end[j + 1], NEIGHBOUR) for j in range(len(end) - 1)
+                                      if moving is not None and moving[j]]
+    return rollouts, ghosts
 
 
 def _font(size: int):
@@ -96,6 +108,9 @@ def draw_frame(image: np.ndarray, surface, frame: Frame | None, marks: list[tupl
     """The rendered road `image` with the roll-outs, intervention marks and the text strip drawn on."""
     from PIL import Image, ImageDraw
 
+    from shieldopt.model import VEHICLE_LENGTH, VEHICLE_WIDTH
+
+    half_l, half_w = VEHICLE_LENGTH / 2, VEHICLE_WIDTH / 2
     h, w = image.shape[:2]
     canvas = Image.new("RGB", (w, h + STRIP), (25, 25, 25))
     canvas.paste(Image.fromarray(image), (0, 0))
@@ -115,6 +130,11 @@ def draw_frame(image: np.ndarray, surface, frame: Frame | None, marks: list[tupl
             ex, ey = pts[-1]
             r = 4 if executed else 3
             draw.ellipse([ex - r, ey - r, ex + r, ey + r], fill=colour)
+        for x, y, heading, colour in frame.ghosts:  # outlines of the predicted poses at the horizon
+            cos, sin = np.cos(heading), np.sin(heading)
+            corners = [(x + cos * dx - sin * dy, y + sin * dx + cos * dy)
+                       for dx, dy in ((half_l, half_w), (half_l, -half_w), (-half_l, -half_w), (-half_l, half_w))]
+            draw.polygon([surface.pos2pix(px, py) for px, py in corners], outline=colour, width=1)
         if frame.intervened:
             draw.rectangle([0, 0, w - 1, h - 1], outline=INTERVENTION, width=3)
     draw.text((6, h + 3), header, fill=(235, 235, 235), font=big)
@@ -186,8 +206,9 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
             if cert.intervened:
                 counts["interventions"] += 1
                 marks.append(tuple(base_env.unwrapped.vehicle.position))
+            rollouts, ghosts = candidate_rollouts(the_shield, base_env, decision)
             snapshot_frame(base_env, Frame(
-                step=cert.step, rollouts=candidate_rollouts(the_shield, base_env, decision),
+                step=cert.step, rollouts=rollouts, ghosts=ghosts,
                 executed=cert.executed, proposed=cert.proposed, margin=cert.margin, certified=cert.certified,
                 outcome=getattr(cert, "outcome", "certified" if cert.certified else "uncertified"), intervened=cert.intervened, braking=decision.braking, correction=decision.correction))
 
@@ -199,7 +220,7 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
         if not np.isfinite(obs).all():
             raise ValueError(f"the observation at step {steps} has NaN or infinite entries")
         if shield == "none":
-            snapshot_frame(env, Frame(steps, [], None, None, None, False, "unshielded", False, None, 0.0))
+            snapshot_frame(env, Frame(steps, [], [], None, None, None, False, "unshielded", False, None, 0.0))
         obs, _, terminated, truncated, info = env.step(drive(env, rng, obs))
         steps += 1
         done = terminated or truncated

@@ -94,7 +94,7 @@ def test_candidate_rollouts_are_the_shields_predictions():
     env.reset()
     shield = shieldopt.Shield("optimisation")
     decision = shield.certify_action(env, 3)
-    rollouts = demo_mod.candidate_rollouts(shield, env, decision)
+    rollouts, ghosts = demo_mod.candidate_rollouts(shield, env, decision)
     assert sorted(a for a, _, _ in rollouts) == list(shieldopt.ACTIONS)
     executed = [path for a, path, colour in rollouts if colour == demo_mod.EXECUTED]
     assert len(executed) == 1
@@ -104,6 +104,7 @@ def test_candidate_rollouts_are_the_shields_predictions():
     n_steps = shield.settings.horizon * shield.predictor.spec.steps_per_action
     assert executed[0].shape == (2, n_steps + 1)
     assert executed[0][0, -1] > start[0]  # and forward along the road
+    assert ghosts[0][:2] == tuple(executed[0][:, -1]) and len(ghosts) > 1  # the ego's end pose, and neighbours'
 
 
 def test_the_rule_based_driver_without_a_shield_is_an_option(tmp_path, capsys):
