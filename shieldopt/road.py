@@ -17,6 +17,8 @@ reported apart from ego collisions.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from highway_env.road.lane import AbstractLane, LineType, SineLane, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
@@ -139,20 +141,28 @@ class MergeRoad(Road):
 
     def close_objects_to(self, vehicle, distance: float, count: int | None = None,
                          see_behind: bool = True, sort: bool = True, vehicles_only: bool = False):
-        """Objects within `distance` on the observer's lane or an adjacent lane."""
+        """Objects within `distance` on the observer's lane or an adjacent lane.
+
+        The distance is numpy's norm of the difference, sqrt(dx·dx + dy·dy), in floats.
+        """
         own_lane = scenario.lane_number(vehicle.lane_index)
+        x, y = vehicle.position.tolist()
 
         def visible(o) -> bool:
-            return (np.linalg.norm(o.position - vehicle.position) < distance
-                    and abs(scenario.lane_number(o.lane_index) - own_lane) <= 1)
+            ox, oy = o.position.tolist()
+            dx, dy = ox - x, oy - y
+            return math.sqrt(dx * dx + dy * dy) < distance and abs(scenario.lane_number(o.lane_index) - own_lane) <= 1
 
-        vehicles = [v for v in self.vehicles if v is not vehicle and visible(v)
-                    and (see_behind or -2 * vehicle.LENGTH < vehicle.lane_distance_to(v))]
-        obstacles = [o for o in self.objects
-                     if visible(o) and -2 * vehicle.LENGTH < vehicle.lane_distance_to(o)]
-        objects_ = vehicles if vehicles_only else vehicles + obstacles
+        behind = -2 * vehicle.LENGTH
+        found = [(v, vehicle.lane_distance_to(v)) for v in self.vehicles if v is not vehicle and visible(v)]
+        if not see_behind:
+            found = [(v, d) for v, d in found if behind < d]
+        if not vehicles_only:
+            obstacles = [(o, vehicle.lane_distance_to(o)) for o in self.objects if visible(o)]
+            found += [(o, d) for o, d in obstacles if behind < d]
         if sort:
-            objects_ = sorted(objects_, key=lambda o: abs(vehicle.lane_distance_to(o)))
+            found.sort(key=lambda pair: abs(pair[1]))
+        objects_ = [o for o, _ in found]
         if count:
             objects_ = objects_[:count]
         return objects_

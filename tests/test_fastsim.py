@@ -100,6 +100,9 @@ def test_math_gives_numpy_values_here():
                                  (np.sqrt, math.sqrt, np.abs(x))):
         assert all(np_f(v) == math_f(float(v)) for v in values), np_f.__name__
     assert all(utils.wrap_to_pi(np.float64(v)) == fastsim.wrap_to_pi(float(v)) for v in x)
+    pairs = x.reshape(-1, 2)
+    assert all(np.linalg.norm(p) == math.sqrt(p[0] * p[0] + p[1] * p[1]) for p in pairs)
+    assert all(np.dot(p, q) == p[0] * q[0] + p[1] * q[1] for p, q in zip(pairs[::2], pairs[1::2]))
 
 
 def test_fast_lanes_give_stock_geometry():
