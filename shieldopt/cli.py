@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--mode", choices=[*sorted(MODES), "all"], default="all",
                         help="traffic mode, or all three (default: all)")
     verify.add_argument("--episodes", type=_positive_int, default=3, help="episodes per mode (default: 3)")
-    verify.add_argument("--seed", type=_seed, default=0, help="seed of the episode seed list (default: 0)")
+    verify.add_argument("--seed", type=_seed, default=0, help="base seed of verify's own episode seed stream (default: 0)")
     verify.add_argument("--shield", choices=["heuristic", "optimisation", "none"], default="optimisation",
                         help="shield to run (default: optimisation)")
     verify.add_argument("--horizon", type=_positive_int, default=7, help="prediction horizon T_n (default: 7)")
