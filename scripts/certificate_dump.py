@@ -7,7 +7,10 @@ The first form decides on 100 + 100 hard-mode states (bench_shield.py's shielded
 unshielded sets, seed 0) with each shield at T_n = 3, 7 and 9, and writes the 1,200
 certificates without their solve times. The second counts the decisions that differ,
 field by field, in the executed action and in the certified flag, and the largest
-difference between two certified margins.
+difference between two certified margins. Fields that only one of the two versions writes
+are named and left out of the field-by-field count. Under the shielded set, a version whose
+shield can change an episode's course (a backup where the other version fell back) samples
+different states from there on.
 """
 
 from __future__ import annotations
@@ -50,9 +53,14 @@ def compare(a_path: Path, b_path: Path) -> int:
     certified = sum(x["certified"] != y["certified"] for x, y in zip(a, b))
     margins = [abs(x["margin"] - y["margin"]) for x, y in zip(a, b)
                if x["margin"] is not None and y["margin"] is not None]
-    identical = sum(x == y for x, y in zip(a, b))
-    print(f"{len(a)} decisions: {identical} identical in every field; executed action differs in {executed}, "
-          f"certified flag in {certified}; largest margin difference {max(margins, default=0.0):.3g} m")
+    only = sorted(set(a[0]) ^ set(b[0])) if a else []
+    identical = sum({k: v for k, v in x.items() if k not in only} == {k: v for k, v in y.items() if k not in only}
+                    for x, y in zip(a, b))
+    differ = [i for i, (x, y) in enumerate(zip(a, b)) if x["executed"] != y["executed"] or x["certified"] != y["certified"]]
+    print(f"{len(a)} decisions: {identical} identical in every common field; executed action differs in {executed}, "
+          f"certified flag in {certified} (decisions {differ[:20]}{' ...' if len(differ) > 20 else ''}); "
+          f"largest margin difference {max(margins, default=0.0):.3g} m"
+          + (f"; fields in one version only: {only}" if only else ""))
     return 0
 
 

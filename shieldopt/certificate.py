@@ -14,6 +14,7 @@ over the horizon against highway-env's own simulation.
   that check, `plan` the shifted plan, `certified` and `margin` its result.
 * "dead_end": neither a candidate nor the remembered plan is certified (`backup`
   holds the failed check); `dead_end` says why, by cause (Shield._dead_end_cause).
+  The plan still runs, uncertified: `plan` and `correction` are what is executed.
 * "uncertified": no candidate is certified and there is no plan to fall back on
   (the first decision of an episode, or the heuristic shield, which keeps none).
 """
@@ -71,7 +72,7 @@ class Certificate:
     solve_ms: float  # wall time of the whole decision [ms]
     reason: str = ""  # why a decision is uncertified, when it is
     outcome: str = "certified"  # "certified", "backup", "dead_end" or "uncertified" (see the module's doc)
-    plan: dict | None = None  # the plan executed, when certified (shieldopt.plan.Plan.to_dict)
+    plan: dict | None = None  # the plan executed (shieldopt.plan.Plan.to_dict); None in a fallback without one
     backup: CandidateResult | None = None  # the remembered plan re-verified, when no candidate was certified
     dead_end: dict | None = None  # {"cause", "detail", "object", "vehicle_error"} of a dead end
 

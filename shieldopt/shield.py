@@ -17,9 +17,10 @@
   whole plan, continuation included (shieldopt.plan), and the shield remembers
   it. Where no candidate is certified, the remembered plan one step on (the
   *backup*) is re-verified and, if certified, executed. Else the decision is a
-  dead end, recorded with its cause, and the fallback runs: the candidate whose
-  predicted collision comes latest (then the largest gap), braking at a_min,
-  uncertified. The shield never raises on a bad state.
+  dead end, recorded with its cause, and the plan still runs, uncertified. With
+  no plan to fall back on, the fallback runs: the candidate whose predicted
+  collision comes latest (then the largest gap), braking at a_min, uncertified.
+  The shield never raises on a bad state.
 
 Both shields work out each distinct candidate once: an action whose targets
 (speed and lane) equal another's, such as LANE_LEFT on the upper lane, takes
@@ -486,8 +487,9 @@ class Shield:
                 reason: str | None = None) -> Decision:
         s = self.settings
         certified = chosen.certified
-        braking = None if certified else s.a_min
-        correction = chosen.correction[0] if certified and chosen.correction else 0.0
+        runs = certified or outcome == "dead_end"  # chosen's own corrections run (a dead end's: the plan's)
+        braking = None if runs else s.a_min
+        correction = chosen.correction[0] if runs and chosen.correction else 0.0
         if reason is None:
             reason = "" if certified else "no candidate is certified; braking at a_min"
         if self.kind == "heuristic":
@@ -498,7 +500,7 @@ class Shield:
             proposed=proposed, executed=chosen.action,
             intervened=chosen.action != proposed or braking is not None or abs(correction) > 1e-9,
             certified=certified, margin=chosen.margin if certified else None,
-            correction=list(chosen.correction) if certified else [0.0] * s.horizon, braking=braking,
+            correction=list(chosen.correction) if runs else [0.0] * s.horizon, braking=braking,
             candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
             outcome=outcome or ("certified" if certified else "uncertified"),
             plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end)
@@ -506,8 +508,8 @@ class Shield:
 
     # ------------------------------------------------------------ the backup
     def _without_candidate(self, env, step, snap, proposed, fallback: CandidateResult, candidates, start) -> Decision:
-        """No candidate is certified: the remembered plan, shifted to now and re-verified, if it is
-        certified (a backup); else a dead end, and the fallback (`fallback`) runs."""
+        """No candidate is certified: the remembered plan, shifted to now and re-verified, runs; certified,
+        it is a backup, else a dead end. Without a plan, the fallback (`fallback`) runs, braking at a_min."""
         s, spec = self.settings, self.predictor.spec
         plan = self._plan
         shift = plan.steps_since(env, spec.steps_per_action) if plan is not None else None
@@ -527,18 +529,20 @@ class Shield:
         if backup.certified:
             return self._decide(step, snap.digest, proposed, backup, candidates, start, outcome="backup",
                                 plan=self._plan, backup=backup)
+        # A dead end: the plan is still executed, uncertified. It is what the last certificate's
+        # continuation argument rests on, where a switch to another action braking at a_min (the
+        # fallback without a plan) is a move that nothing predicted.
         cause = self._dead_end_cause(env, snap, plan, shift, pred, check)
-        self._plan.unfollowed()
-        return self._decide(step, snap.digest, proposed, fallback, candidates, start, outcome="dead_end",
+        return self._decide(step, snap.digest, proposed, backup, candidates, start, outcome="dead_end", plan=self._plan,
                             backup=backup, dead_end=cause,
-                            reason="no candidate is certified, nor the remembered plan; braking at a_min")
+                            reason="no candidate is certified, nor the remembered plan; the plan runs uncertified")
 
     def _dead_end_cause(self, env, snap, plan: Plan, shift: int, pred: Prediction, check: _Assessment) -> dict:
         """Why the remembered plan failed: the object it fails on, and whether the plan's prediction of
         the vehicles was wrong.
 
         Causes, in this order: "not_followed" (the decisions since the plan started did not all
-        execute it: a dead end's fallback ran instead); "unmodelled" (it fails on the bound on the
+        execute it: a state that could not be predicted was met with braking instead); "unmodelled" (it fails on the bound on the
         unmodelled vehicles, or on a vehicle the plan did not model); "untraced" (the plan's
         roll-out does not reach the present); "prediction" (a vehicle is where no branch of the
         plan's roll-out put it: the failing one if it is, else the one off by most); and, where
@@ -564,7 +568,7 @@ class Shield:
         worst = max(errors.values(), key=lambda e: e[0]) if errors else None
         result = {"object": obj, "vehicle_error": None if worst is None else worst[0]}
         if not plan.followed:
-            return {"cause": "not_followed", "detail": f"{why}; the plan was not executed since a dead end", **result}
+            return {"cause": "not_followed", "detail": f"{why}; the plan was not executed throughout", **result}
         if obj == n + 1 or (failing is not None and errors and id(failing) not in errors):
             what = "the bound on the unmodelled vehicles" if obj == n + 1 else f"vehicle {obj}, not modelled by the plan"
             return {"cause": "unmodelled", "detail": f"{why} ({what})", **result}
@@ -606,6 +610,8 @@ class Shield:
         remembered = plan is not None and plan.steps_since(env, env.unwrapped.config["simulation_frequency"]
                                                            // env.unwrapped.config["policy_frequency"]) is not None
         dead_end = {"cause": "bad_state", "detail": reason, "object": None, "vehicle_error": None} if remembered else None
+        if remembered:
+            plan.unfollowed()  # braking now, not the plan
         cert = Certificate(step=step, state_digest="", shield=self.kind, horizon=s.horizon, d_min=s.d_min,
                            proposed=proposed, executed=action, intervened=braking is not None or action != proposed,
                            certified=False, margin=None, correction=[0.0] * s.horizon, braking=braking,

@@ -155,18 +155,32 @@ def test_with_neither_a_candidate_nor_the_backup_certified_the_decision_is_a_dea
                         target_speed=0.0)
     _, _, _, _, info = env.step(IDLE)
     cert = info["shield"]
-    assert cert["outcome"] == "dead_end" and not cert["certified"] and cert["braking"] == shield.settings.a_min
+    assert cert["outcome"] == "dead_end" and not cert["certified"] and cert["margin"] is None
     assert not any(c["certified"] for c in cert["candidates"]) and not cert["backup"]["certified"]
+    # The plan still runs, uncertified, in lane.
+    assert cert["executed"] == IDLE and cert["braking"] is None
+    assert cert["correction"] == cert["plan"]["correction"] == cert["backup"]["correction"]
+    assert cert["plan"]["shift"] == 1 and cert["correction"][-1] < 0  # the continuation begins
     cause = cert["dead_end"]
     if known:
         assert cause["cause"] == "prediction" and "vehicle 0 of the plan" in cause["detail"]
         assert cause["vehicle_error"] > 10.0  # it was predicted some 40 m further on
     else:
         assert cause["cause"] == "unmodelled"
-    # The next one falls back on a plan that was not executed: its cause says so.
+    # The next decision falls back on the same plan, one more step on.
     _, _, _, _, info = env.step(IDLE)
-    if info["shield"]["outcome"] == "dead_end":
-        assert info["shield"]["dead_end"]["cause"] == "not_followed"
+    assert info["shield"]["outcome"] in ("backup", "dead_end") and info["shield"]["plan"]["shift"] == 2
+
+
+def test_a_state_that_cannot_be_predicted_after_a_certified_one_is_a_dead_end(empty_env):
+    leader = _cruising(empty_env)
+    shield = Shield("optimisation")
+    env = ShieldWrapper(empty_env, shield)
+    env.step(IDLE)
+    leader.position[0] = np.nan
+    cert = shield.certify_action(empty_env, IDLE).certificate
+    assert cert.outcome == "dead_end" and cert.dead_end["cause"] == "bad_state" and cert.braking == shield.settings.a_min
+    assert not shield._plan.followed  # braking, not the plan, runs now
 
 
 def test_the_first_decision_without_a_certified_candidate_has_no_plan_to_fall_back_on(empty_env, monkeypatch):
