@@ -114,32 +114,42 @@ class FastRoadNetwork(RoadNetwork):
 
     _lanes: list | None = None  # ((from, to, id), lane) in the graph's order, made on first use
 
-    def get_closest_lane_index(self, position, heading: float | None = None):
+    def get_closest_lane_index(self, position, heading: float | None = None, hint=None):
+        """highway-env's closest lane: the first lane of least `distance_with_heading`.
+
+        `hint`, a lane likely to be close (a vehicle's current lane), bounds the minimum from
+        the start, so that lanes whose lateral offset alone exceeds it are skipped; the other
+        terms of the distance are >= 0, and adding them cannot lower a float sum.
+        """
         if self._lanes is None:  # the network is complete once the road is built
             self._lanes = [((_from, _to, _id), lane) for _from, to_dict in self.graph.items()
                            for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
         if heading is None or type(position) is not np.ndarray:
             return super().get_closest_lane_index(position, heading)
         x, y = position.tolist()
+        bound = math.inf if not isinstance(hint, tuple) else _distance_with_heading(self.get_lane(hint), x, y, position, heading)
         best_index, best = None, math.inf
         for index, lane in self._lanes:
             if type(lane) is FastStraightLane:
-                # StraightLane.distance_with_heading, inlined; skip a lane whose lateral offset alone
-                # is no better (the other terms are >= 0, and adding them cannot lower a float sum).
-                dx, dy = x - lane._x0, y - lane._y0
-                r = dx * lane._l0 + dy * lane._l1
-                if best_index is not None and abs(r) >= best:
+                r = (x - lane._x0) * lane._l0 + (y - lane._y0) * lane._l1
+                if abs(r) > bound or (best_index is not None and abs(r) >= best):
                     continue
-                s = dx * lane._d0 + dy * lane._d1
-                angle = abs(wrap_to_pi(heading - lane._heading))
-                d = abs(r) + max(s - lane._length, 0) + max(0 - s, 0) + 1.0 * angle
-            else:
-                d = lane.distance_with_heading(position, heading)
+            d = _distance_with_heading(lane, x, y, position, heading)
             if d != d:  # np.argmin picks the first NaN
                 return index
             if best_index is None or d < best:  # np.argmin picks the first minimum
                 best_index, best = index, d
         return best_index
+
+
+def _distance_with_heading(lane, x: float, y: float, position, heading: float) -> float:
+    """`lane.distance_with_heading(position, heading)`, inlined for a straight lane."""
+    if type(lane) is not FastStraightLane:
+        return lane.distance_with_heading(position, heading)
+    dx, dy = x - lane._x0, y - lane._y0
+    s, r = dx * lane._d0 + dy * lane._d1, dx * lane._l0 + dy * lane._l1
+    angle = abs(wrap_to_pi(heading - lane._heading))
+    return abs(r) + max(s - lane._length, 0) + max(0 - s, 0) + 1.0 * angle
 
 
 class FastControlledVehicle(ControlledVehicle):
@@ -164,6 +174,15 @@ class FastControlledVehicle(ControlledVehicle):
         self.heading = heading + speed * math.sin(beta) / (self.LENGTH / 2) * dt
         self.speed = speed + self.action["acceleration"] * dt
         self.on_state_update()
+
+    def on_state_update(self) -> None:
+        # Vehicle.on_state_update, with the current lane as the closest-lane search's hint.
+        if self.road:
+            self.lane_index = self.road.network.get_closest_lane_index(self.position, self.heading,
+                                                                       hint=self.lane_index)
+            self.lane = self.road.network.get_lane(self.lane_index)
+            if self.road.record_history:
+                self.history.appendleft(self.create_from(self))
 
     def steering_control(self, target_lane_index) -> float:
         # np.clip of a scalar is min(max()); math's asin, atan and tan give numpy's values.

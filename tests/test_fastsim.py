@@ -124,7 +124,10 @@ def test_fast_lanes_give_stock_geometry():
             assert fast.after_end(p) == stock.after_end(p)
             assert fast.distance_with_heading(p, h) == stock.distance_with_heading(p, h)
     for p, h in zip(points, headings):
-        assert fast_net.get_closest_lane_index(p, h) == stock_net.get_closest_lane_index(p, h)
+        expected = stock_net.get_closest_lane_index(p, h)
+        assert fast_net.get_closest_lane_index(p, h) == expected
+        hint = indices[int(rng.integers(len(indices)))]  # a vehicle's current lane, close or not
+        assert fast_net.get_closest_lane_index(p, h, hint=hint) == expected
     nan = np.array([np.nan, 1.0])
     assert fast_net.get_closest_lane_index(nan, 0.0) == stock_net.get_closest_lane_index(nan, 0.0)
 
