@@ -261,6 +261,7 @@ class FastRoadMixin:
 
     _along: dict | None = None  # lane index -> [(order, object, s)] while vehicles act
     _occupancy: dict | None = None  # id(lane) -> [(order, object, s)] of the objects on it
+    _placed: list | None = None  # (order, object, x, y) of every non-landmark object
 
     def act(self) -> None:
         self._along, self._occupancy = {}, {}
