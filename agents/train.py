@@ -345,7 +345,9 @@ def train_sb3(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
         raise ValueError(f"the checkpoint has {len(episodes)} workers' episode counters, not {cfg.workers}: "
                          f"resume with --workers {len(episodes)}")
     thunks = [_SB3Env(cfg.spec, cfg.seed, w, cfg.workers, episodes[w]) for w in range(cfg.workers)]
-    env = SubprocVecEnv(thunks, start_method="spawn") if cfg.workers > 1 else DummyVecEnv(thunks)
+    # Forked like agents.workers' env workers: they never call torch, and start without re-importing.
+    method = "fork" if sys.platform == "linux" else "spawn"
+    env = SubprocVecEnv(thunks, start_method=method) if cfg.workers > 1 else DummyVecEnv(thunks)
     cls = sb3_class(cfg.algo)
     try:
         if run.state:

@@ -2,8 +2,11 @@
 
 Each worker builds the env and the ShieldWrapper itself (`EnvSpec.make`), since
 the shield holds compiled CasADi functions that are cheaper to build than to
-send. Processes are started with "spawn", so that no torch or OpenMP state of
-the learner is forked into them.
+send. On Linux the env workers are forked: they never call torch, so the
+learner's torch state cannot hurt them, and they start without importing
+anything again (a spawned worker took several seconds more to start here). The
+evaluation worker runs torch, so it is spawned, away from the learner's OpenMP
+state; it starts in the background and training does not wait for it.
 
 Episode seeds come from `shieldopt.seeds`: worker w of n plays episodes
 w, w + n, w + 2n, ... of the run's training stream, so that every episode has
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import traceback
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -122,14 +126,12 @@ class _Local:
         self.env.close()
 
 
-def _serve(conn, build: Callable[[], Any]) -> None:
+def _serve(conn, build: Callable[[], Any], uses_torch: bool) -> None:
     """A worker's loop: call methods of the object `build()` returns, by name, until told to close."""
-    try:
+    if uses_torch:
         import torch
 
         torch.set_num_threads(1)  # one core per worker
-    except ImportError:
-        pass
     try:
         target = build()
         conn.send(("ok", None))
@@ -158,10 +160,11 @@ class WorkerError(RuntimeError):
 class _Process:
     """An object built and called in a spawned process; `call_async` then `result` overlaps work."""
 
-    def __init__(self, build: Callable[[], Any]) -> None:
-        ctx = mp.get_context("spawn")
+    def __init__(self, build: Callable[[], Any], uses_torch: bool = False) -> None:
+        method = "fork" if sys.platform == "linux" and not uses_torch else "spawn"
+        ctx = mp.get_context(method)
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_serve, args=(child, build), daemon=True)
+        self.proc = ctx.Process(target=_serve, args=(child, build, uses_torch), daemon=True)
         self.proc.start()
         child.close()
         self.pending = True  # the build's answer
@@ -346,7 +349,7 @@ class Evaluator:
     def _target(self):
         if self._worker is None:
             builder = _EvalBuilder(self.spec)
-            self._worker = _Process(builder) if self.background else builder()
+            self._worker = _Process(builder, uses_torch=True) if self.background else builder()
         return self._worker
 
     def submit(self, payload: dict, step: int, episode: int) -> None:

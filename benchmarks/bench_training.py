@@ -1,65 +1,157 @@
-"""Training throughput: env steps per second including SAC-Discrete updates, per shield, in one run.
+"""Training throughput: env steps per second of whole training runs, today's defaults against a baseline.
 
-    python benchmarks/bench_training.py [--steps N] [--json] [--out FILE]
+    python benchmarks/bench_training.py [--steps N] [--repeats R] [--baseline REF] [--json] [--out FILE]
 
-Each configuration trains SAC-Discrete on easy mode for the same number of steps
-(updates every 4 steps after a short warm-up), in rotating order over `--repeats`.
+Every configuration trains on hard mode under the optimisation shield at
+T_n = 7 (the headline Safe SACD setting) for N env steps, each in a fresh
+process, in rotating order over R repeats, so that all see the same machine
+load. The rate is N over the wall time of `train()`, worker start-up included; the
+CPU time per step (learner and workers together) is reported beside it, since
+on a shared machine it is the steadier of the two.
+
+  sacd_baseline, ppo_baseline   agents/ as committed at REF (default: the commit
+                                before env workers), on today's env: one env in
+                                the learner's process, the paper's SAC-Discrete
+                                update cost
+  sacd, ppo                     today's defaults (`python -m agents.train` without flags)
+  sacd_paper                    today's code with the paper's update cost (--paper-settings)
+  sacd_eval, sacd_eval_inline   today's defaults with periodic evaluation, in its
+                                worker and inline: 2 evaluation episodes every 10
+                                training episodes, the paper's ratio of evaluation
+                                to training episodes (10 every 50)
+
+The runs without "eval" in their name evaluate only once, at the end (one episode).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from agents.sacd import SACDConfig
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from shieldopt.io import atomic_write_json  # noqa: E402
+from shieldopt.provenance import provenance  # noqa: E402
+
+BASELINE_REF = "0df55a6"  # agents/ before env workers, evaluation worker and update knobs
+COMMON = {"shield": "optimisation", "horizon": 7, "mode": "hard", "seed": 0, "eval_episodes": 1,
+          "eval_every_episodes": 10**9, "checkpoint_every": 10**9}
+CONFIGS = {
+    "sacd_baseline": ("baseline", {"algo": "sacd"}, {}),
+    "sacd": ("current", {"algo": "sacd"}, {}),
+    "sacd_paper": ("current", {"algo": "sacd"}, {"paper": True}),
+    "sacd_eval": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2}, {}),
+    "sacd_eval_inline": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2,
+                                     "eval_in_worker": False}, {}),
+    "ppo_baseline": ("baseline", {"algo": "ppo"}, {}),
+    "ppo": ("current", {"algo": "ppo"}, {}),
+}
+
+# Run in a fresh process by `--one`: builds the TrainConfig of whichever agents/ is on the path.
+DRIVER = """
+import json, os, sys, time
+from dataclasses import replace
+from agents import sacd as sacd_module
 from agents.train import TrainConfig, train
-from shieldopt.io import atomic_write_json
-from shieldopt.provenance import provenance
+if __name__ == "__main__":  # not in the spawned env workers, which import this file too
+    spec = json.loads(sys.argv[1])
+    base = getattr(sacd_module, "PAPER", None) if spec.pop("paper", False) else None
+    sacd = replace(base or sacd_module.SACDConfig(), start_steps=spec.pop("start_steps"))
+    cfg = TrainConfig(**spec, sacd=sacd)
+    t0, c0 = time.perf_counter(), os.times()
+    result = train(cfg, progress=False)
+    seconds, c1 = time.perf_counter() - t0, os.times()
+    # CPU time of the learner and of every worker it started and joined: the cost on any machine.
+    cpu = sum(getattr(c1, f) - getattr(c0, f) for f in ("user", "system", "children_user", "children_system"))
+    evals = sum(1 for _ in open(cfg.out + "/metrics.csv") if _.startswith("eval,"))
+    print(json.dumps({"steps": result["step"], "seconds": seconds, "cpu_seconds": cpu, "evaluations": evals,
+                      "episodes": result["episode"]}))
+"""
 
-SHIELDS = ("none", "heuristic", "optimisation")
+
+def export_baseline(ref: str, into: Path) -> Path:
+    """agents/ as committed at `ref`, in a folder of its own, to run against today's shieldopt."""
+    archive = subprocess.run(["git", "-C", str(ROOT), "archive", ref, "agents"], capture_output=True, check=True)
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive.stdout, check=True)
+    return into
 
 
-def run_once(shield: str, steps: int, seed: int) -> float:
+def run_one(name: str, steps: int, baseline_dir: Path) -> dict:
+    where, fields, extra = CONFIGS[name]
     with tempfile.TemporaryDirectory() as out:
-        cfg = TrainConfig(algo="sacd", shield=shield, mode="easy", steps=steps, seed=seed, out=out,
-                          eval_every_episodes=10**9, eval_episodes=1, checkpoint_every=10**9,
-                          sacd=replace(SACDConfig(), start_steps=min(256, steps // 4)))
-        t0 = time.perf_counter()
-        train(cfg, progress=False)
-        return steps / (time.perf_counter() - t0)
+        spec = {**COMMON, **fields, **extra, "steps": steps, "out": out, "start_steps": min(256, steps // 4)}
+        path = [str(baseline_dir if where == "baseline" else ROOT), str(ROOT)]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
+        driver = Path(out) / "driver.py"
+        driver.write_text(DRIVER)
+        proc = subprocess.run([sys.executable, str(driver), json.dumps(spec)], capture_output=True, text=True,
+                              env=env, cwd=out)
+        if proc.returncode:
+            raise RuntimeError(f"{name} failed: {proc.stderr.strip().splitlines()[-1]}")
+        result = json.loads(proc.stdout.strip().splitlines()[-1])
+    return {**result, "steps_per_s": result["steps"] / result["seconds"],
+            "cpu_ms_per_step": 1000 * result["cpu_seconds"] / result["steps"]}
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=1500)
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--baseline", default=BASELINE_REF, help="git ref of the baseline's agents/")
+    parser.add_argument("--only", nargs="+", choices=list(CONFIGS), help="a subset of the configurations")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
-    rates = {s: [] for s in SHIELDS}
-    for r in range(args.repeats):
-        for shield in SHIELDS[r % 3:] + SHIELDS[:r % 3]:
-            rates[shield].append(run_once(shield, args.steps, args.seed))
-    base = float(np.median(rates["none"]))
-    result = {"steps": args.steps, "repeats": args.repeats,
-              "steps_per_s": {s: float(np.median(v)) for s, v in rates.items()},
-              "relative_to_unshielded": {s: float(np.median(v)) / base for s, v in rates.items()},
-              "note": "includes one final evaluation episode per run", "provenance": provenance()}
+    if args.steps < 8 or args.repeats < 1:
+        parser.error("--steps must be at least 8 and --repeats positive")
+    names = args.only or list(CONFIGS)
+    runs: dict[str, list[dict]] = {n: [] for n in names}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_training_"))
+    try:
+        try:
+            baseline_dir = export_baseline(args.baseline, tmp)
+        except subprocess.CalledProcessError:
+            parser.error(f"cannot export agents/ at git ref {args.baseline!r}")
+        for r in range(args.repeats):
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                t0 = time.perf_counter()
+                runs[name].append(run_one(name, args.steps, baseline_dir))
+                print(f"{name}: {runs[name][-1]['steps_per_s']:.1f} steps/s ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr, flush=True)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    rate = {n: float(np.median([x["steps_per_s"] for x in v])) for n, v in runs.items()}
+    cpu = {n: float(np.median([x["cpu_ms_per_step"] for x in v])) for n, v in runs.items()}
+    result = {"steps": args.steps, "repeats": args.repeats, "baseline_ref": args.baseline,
+              "setting": "hard mode, optimisation shield, T_n = 7", "cpus": os.cpu_count(),
+              "load_average_at_end": os.getloadavg()[0], "steps_per_s": rate, "cpu_ms_per_step": cpu,
+              "runs": runs}
+    for algo in ("sacd", "ppo"):
+        if algo in rate and f"{algo}_baseline" in rate:
+            result[f"{algo}_speedup"] = rate[algo] / rate[f"{algo}_baseline"]
+    if "sacd" in rate:
+        for name in ("sacd_eval", "sacd_eval_inline"):
+            if name in rate:
+                # Fraction of training throughput lost to evaluating 2 episodes every 10 training episodes.
+                result[f"{name}_cost"] = 1 - rate[name] / rate["sacd"]
+    result["provenance"] = provenance()
     if args.out:
         atomic_write_json(args.out, result)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        for s in SHIELDS:
-            print(f"{s:>13}: {result['steps_per_s'][s]:.0f} steps/s ({result['relative_to_unshielded'][s]:.2f}x)")
+        for n, v in rate.items():
+            print(f"{n:>17}: {v:.1f} steps/s, {cpu[n]:.1f} CPU ms per step")
     return 0
 
 

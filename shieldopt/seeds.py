@@ -31,12 +31,16 @@ def stream(purpose: str, mode: str, seed: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(int(seed), spawn_key=(PURPOSES.index(purpose), MODES.index(mode)))
 
 
-def episode_seeds(purpose: str, mode: str, seed: int, count: int, start: int = 0) -> list[int]:
-    """Reset seeds of episodes start, ..., start + count - 1 of the (purpose, mode, seed) stream."""
+def seed_array(purpose: str, mode: str, seed: int, count: int, start: int = 0) -> np.ndarray:
+    """Reset seeds of episodes start, ..., start + count - 1 of the (purpose, mode, seed) stream, as uint64."""
     if count < 0 or start < 0:
         raise ValueError(f"count and start must be non-negative, got {count} and {start}")
-    words = stream(purpose, mode, seed).generate_state(start + count, np.uint64)[start:] & _MASK
-    return [int(w) for w in words]
+    return stream(purpose, mode, seed).generate_state(start + count, np.uint64)[start:] & _MASK
+
+
+def episode_seeds(purpose: str, mode: str, seed: int, count: int, start: int = 0) -> list[int]:
+    """`seed_array` as Python ints, what env.reset(seed=...) and JSON summaries take."""
+    return [int(w) for w in seed_array(purpose, mode, seed, count, start)]
 
 
 def describe(purpose: str, mode: str, seed: int) -> dict:

@@ -14,7 +14,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from agents import checkpoint  # noqa: E402
-from agents.sacd import SACD, SACDConfig  # noqa: E402
+from agents.sacd import SACD, ReplayBuffer, SACDConfig  # noqa: E402
 from agents.train import TrainConfig, main as train_main, train  # noqa: E402
 
 
@@ -60,13 +60,18 @@ def test_losses_match_the_papers_equations():
 
 
 @pytest.mark.parametrize("algo", ["sacd", "ppo", "a2c", "acktr"])
-@pytest.mark.parametrize("shield", ["none", "heuristic", "optimisation"])
-def test_tiny_training_saves_and_loads(tmp_path, algo, shield):
+@pytest.mark.parametrize("shield, workers", [("none", 1), ("heuristic", 1), ("optimisation", 2)])
+def test_tiny_training_saves_and_loads(tmp_path, algo, shield, workers):
     cfg = TrainConfig(algo=algo, shield=shield, mode="easy", steps=300, seed=1, out=str(tmp_path),
-                      eval_every_episodes=2, eval_episodes=1, checkpoint_every=100,
+                      eval_every_episodes=2, eval_episodes=1, checkpoint_every=100, workers=workers,
                       sacd=SACDConfig(start_steps=50, batch_size=32, target_update_every=100))
     result = train(cfg, progress=False)
     assert result["step"] == 300
+    saved = checkpoint.load(tmp_path / "checkpoint.pt")
+    assert saved["step"] == 300 and len(saved["worker_episodes"]) == workers
+    # Every finished episode is one train row, and the workers started at least that many.
+    train_rows = [l for l in (tmp_path / "metrics.csv").read_text().splitlines() if l.startswith("train,")]
+    assert len(train_rows) == result["episode"] <= sum(saved["worker_episodes"])
     for name in ("config.json", "metrics.csv", "model.pt", "checkpoint.pt"):
         assert (tmp_path / name).exists()
     policy = checkpoint.load_policy(tmp_path / "model.pt")
@@ -74,14 +79,16 @@ def test_tiny_training_saves_and_loads(tmp_path, algo, shield):
     assert action in range(5)
     lines = (tmp_path / "metrics.csv").read_text().splitlines()
     assert lines[0].startswith("kind,step,episode") and any(l.startswith("eval,") for l in lines[1:])
-    if shield != "none":
-        assert json.loads((tmp_path / "config.json").read_text())["shield"] == shield
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["shield"] == shield and config["workers"] == workers
+    assert config["seed_streams"]["train"]["purpose"] == "train" and len(config["seed_streams"]["eval"]["seeds"]) == 1
 
 
 def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
+    """Kill a run with two env workers after a checkpoint; --resume continues its counters and its buffer."""
     args = [sys.executable, "-m", "agents.train", "--shield", "none", "--mode", "easy", "--steps", "600",
             "--seed", "2", "--out", str(tmp_path), "--checkpoint-every", "100", "--start-steps", "50",
-            "--eval-every-episodes", "1000"]
+            "--eval-every-episodes", "3", "--eval-episodes", "1", "--batch-size", "32"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = tmp_path / "checkpoint.pt"
     deadline = time.time() + 240
@@ -94,19 +101,35 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     state = checkpoint.load(ckpt)  # never half-written
     killed_at = state["step"]
     assert killed_at % 100 == 0 and 0 < killed_at < 600
+    saved = ReplayBuffer(600, 25)
+    saved.load_state_dict(state["buffer"])
+    assert saved.size == killed_at
     assert train_main(args[3:] + ["--resume"]) == 0
     config = json.loads((tmp_path / "config.json").read_text())
     assert config["resumed_at_step"] == killed_at
     final = checkpoint.load(ckpt)
     assert final["step"] == 600
+    resumed = ReplayBuffer(600, 25)
+    resumed.load_state_dict(final["buffer"])
+    assert resumed.size == 600  # the resumed run appended to the saved buffer, which it kept as it was
+    for name in ("obs", "next_obs", "actions", "rewards", "terminated"):
+        assert np.array_equal(getattr(resumed, name)[:killed_at], getattr(saved, name)[:killed_at])
+    # Each worker went on with its next episode seed: no episode counter went back.
+    assert all(a >= b for a, b in zip(final["worker_episodes"], state["worker_episodes"]))
+    assert final["episode"] >= state["episode"]
     steps = [int(l.split(",")[1]) for l in (tmp_path / "metrics.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps)
+    # The evaluations asked for before the kill are all recorded (a pending one is re-run on resume).
+    evals = {int(l.split(",")[2]) for l in (tmp_path / "metrics.csv").read_text().splitlines() if l.startswith("eval,")}
+    assert {e for e in range(3, final["episode"] + 1, 3)} <= evals
 
 
 @pytest.mark.parametrize("argv, fragment", [
     (["--algo", "trpo", "--out", "x"], "not implemented yet"),
     (["--mode", "extreme", "--out", "x"], "mode"),
     (["--steps", "0", "--out", "x"], "steps"),
+    (["--workers", "0", "--out", "x"], "workers"),
+    (["--batch-size", "0", "--out", "x"], "batch-size"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
 ])
 def test_bad_training_arguments_are_one_line_exit_2(tmp_path, argv, fragment):

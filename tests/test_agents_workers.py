@@ -1,0 +1,100 @@
+"""Env workers and the evaluation worker: the same transitions and results in processes as in this one."""
+
+import ast
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from agents.sacd import SACD, SACDConfig  # noqa: E402
+from agents.workers import EnvSpec, EnvWorkers, Evaluator  # noqa: E402
+from shieldopt import seeds  # noqa: E402
+
+AGENTS = Path(__file__).resolve().parents[1] / "agents"
+
+
+def _roll(processes: bool, steps: int = 60) -> tuple[list, list[int]]:
+    envs = EnvWorkers(EnvSpec("easy", "optimisation", 3), 2, seed=4, processes=processes)
+    rng = np.random.default_rng(0)
+    try:
+        out = [envs.reset()]
+        for _ in range(steps):
+            envs.step_async(rng.integers(5, size=2))
+            for st in envs.step_wait():
+                out.append((st.obs, st.reward, st.terminated, st.truncated, st.info["shield"]["executed"],
+                            st.reset_obs))
+        return out, envs.episodes()
+    finally:
+        envs.close()
+
+
+@pytest.mark.slow
+def test_workers_in_processes_step_exactly_as_in_this_one():
+    local, local_episodes = _roll(False)
+    remote, remote_episodes = _roll(True)
+    assert local_episodes == remote_episodes and sum(local_episodes) > 2  # some episodes ended and reset
+    assert np.array_equal(local[0], remote[0])
+    for a, b in zip(local[1:], remote[1:]):
+        assert np.array_equal(a[0], b[0]) and a[1:5] == b[1:5]
+        assert (a[5] is None) == (b[5] is None) and (a[5] is None or np.array_equal(a[5], b[5]))
+
+
+def test_fewer_actions_than_workers_step_only_the_first():
+    envs = EnvWorkers(EnvSpec("easy"), 2, seed=0, processes=False)
+    envs.reset()
+    envs.step_async([1])
+    assert len(envs.step_wait()) == 1
+    envs.close()
+
+
+@pytest.mark.slow
+def test_evaluation_in_its_worker_gives_the_inline_result():
+    model = SACD(25, 5, SACDConfig(hidden=16))
+    payload = {"algo": "sacd", "obs_dim": 25, "n_actions": 5, "config": {"sacd": {"hidden": 16}},
+               "model": model.state_dict()}
+    eval_seeds = seeds.episode_seeds("eval", "easy", 0, 2)
+    results = []
+    for background in (False, True):
+        evaluator = Evaluator(EnvSpec("easy"), eval_seeds, background=background)
+        evaluator.submit(payload, 10, 1)
+        evaluator.submit(payload, 20, 2)
+        results.append(evaluator.poll(wait=True))
+        assert evaluator.pending() == []
+        evaluator.close()
+    assert [(s, e) for s, e, _ in results[1]] == [(10, 1), (20, 2)]
+    assert results[0] == results[1]
+
+
+def _imports(path: Path) -> set[str]:
+    """Modules of `agents` that a file imports, at module level or inside functions."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        elif isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        else:
+            continue
+        found |= {n.split(".")[1] for n in names if n.startswith("agents.") and (AGENTS / f"{n.split('.')[1]}.py").exists()}
+    return found
+
+
+def test_the_agents_modules_import_no_cycle():
+    graph = {p.stem: _imports(p) - {p.stem} for p in AGENTS.glob("*.py")}
+    done, visiting = set(), []
+
+    def visit(module):
+        assert module not in visiting, f"import cycle: {' -> '.join(visiting + [module])}"
+        if module in done:
+            return
+        visiting.append(module)
+        for dep in graph.get(module, ()):
+            visit(dep)
+        visiting.pop()
+        done.add(module)
+
+    for module in graph:
+        visit(module)
+    assert "train" not in graph["checkpoint"] and "checkpoint" not in graph["policies"]
