@@ -73,12 +73,19 @@ class MLPPolicy:
             raise PolicyError(f"{path}: {exc}") from None
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write the layers as float32 arrays (the training precision), atomically."""
+        """Write the layers as float32 arrays (the training precision), atomically.
+
+        An `.npz` as `np.savez` writes it, but with fixed zip timestamps: the same weights give
+        the same bytes, so re-exporting a policy leaves a checkout clean.
+        """
         arrays: dict[str, np.ndarray] = {"format": np.array(FORMAT), "n_layers": np.array(len(self.layers))}
         for i, (w, b) in enumerate(self.layers):
             arrays[f"w{i}"], arrays[f"b{i}"] = w.astype(np.float32), b.astype(np.float32)
         buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
+        with zipfile.ZipFile(buffer, "w", zipfile.ZIP_STORED) as archive:
+            for name, array in arrays.items():
+                with archive.open(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), "w") as f:
+                    np.lib.format.write_array(f, array, allow_pickle=False)
         atomic_write_bytes(path, buffer.getvalue())
 
     def logits(self, obs: np.ndarray) -> np.ndarray:

@@ -77,6 +77,10 @@ def test_the_weights_are_the_source_checkpoints_actor(shipped):
 def test_save_and_load_round_trip(tmp_path, shipped):
     path = tmp_path / "p.npz"
     shipped.save(path)
+    shipped.save(tmp_path / "q.npz")
+    assert path.read_bytes() == (tmp_path / "q.npz").read_bytes()  # re-exporting leaves a checkout clean
+    with np.load(path, allow_pickle=False) as plain:  # an ordinary .npz
+        assert str(plain["format"]) == FORMAT
     again = MLPPolicy.load(path)
     obs = np.random.default_rng(2).uniform(-1, 1, size=(200, 25))
     assert np.array_equal(again.logits(obs), shipped.logits(obs))
