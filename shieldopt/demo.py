@@ -220,7 +220,9 @@ def render_episode(mode: str, seed: int, out: Path, max_steps: int = 300, fps: i
         if not np.isfinite(obs).all():
             raise ValueError(f"the observation at step {steps} has NaN or infinite entries")
         if shield == "none":
-            snapshot_frame(env, Frame(steps, [], [], None, None, None, False, "unshielded", False, None, 0.0))
+            snapshot_frame(env, Frame(step=steps, rollouts=[], ghosts=[], executed=None, proposed=None, margin=None,
+                                         certified=False, outcome="unshielded", intervened=False, braking=None,
+                                         correction=0.0))
         obs, _, terminated, truncated, info = env.step(drive(env, rng, obs))
         steps += 1
         done = terminated or truncated
