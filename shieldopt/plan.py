@@ -14,11 +14,11 @@ target lane, or changing onto it):
 
 * a leader, the merge lane's obstacle or a stopped car: the ego's continuation
   stops before the point the leader reaches braking at b_j (`leader_braking`);
-  every IDM driver of the model brakes at most ACC_MAX = 6 m/s² = b_j. The ego's
-  stopping distance is the continuation's own (`stopping_distance`), not
-  v²/(2·|a_min|): held over a policy step, the speed controller's output rises
-  as the speed falls, so the continuation brakes at 0.9·|a_min| on average and
-  stops 4.6 m later from 20 m/s. Against a static object the slack is then
+  every uncrashed IDM driver of the model brakes at most ACC_MAX = 6 m/s² = b_j.
+  The ego's stopping distance is the continuation's own (`stopping_distance`),
+  not v²/(2·|a_min|): held over a policy step, the speed controller's output
+  rises as the speed falls, so the continuation brakes at 0.9·|a_min| on average
+  and stops 4.6 m later from 20 m/s. Against a static object the slack is then
   invariant along the continuation: the plan shifted by one step keeps it.
 * a follower the ego has moved in front of: it has room to stop behind the ego
   if it brakes at b_f (`follower_braking`), the ego's travel taken as
@@ -26,14 +26,21 @@ target lane, or changing onto it):
 * a stop on a lane line: the ego does not stop turned with a corner in a lane
   whose followers' IDM would not see it (`Shield.stops_unseen`).
 
-So a certified state keeps a stop in reach that needs nothing new from the
-ego: the same plan, one step on, is a candidate at the next decision (the
-*backup*). What the argument assumes and the model does not guarantee: that a
-follower brakes at b_f when it must (IDM brakes as its interaction term grows,
-not at once); followers already behind the ego on its lane at the start, which
-are left to IDM; lane changes and unmodelled vehicles after the horizon. The
-shield therefore re-verifies the shifted plan at every use; where it fails,
-the decision is a *dead end*, recorded with its cause (`Shield._dead_end_cause`).
+So from a certified state the same plan, one step on, is again a candidate at
+the next decision: the *backup*. The argument assumes what the model does not
+guarantee, and each assumption is a way for the backup to fail:
+* a follower brakes at b_f when it must (IDM brakes as its interaction term
+  grows, not at once); followers already behind the ego on its lane at the
+  start are left to IDM, and a crashed leader stops faster than b_j;
+* nothing changes lanes towards the ego after the horizon: a possible cut-in
+  whose MOBIL firing only the one-step-longer window reaches fails the backup
+  (cause "cut_in");
+* the bound on the unmodelled vehicles (any acceleration IDM can command) widens
+  with every step of the window, and has no terminal condition (cause "unmodelled");
+* with d_min > 0 the stop keeps gaps at or above 0, not d_min.
+The shield therefore re-verifies the shifted plan at every use. Where it fails,
+the decision is a *dead end*, recorded with its cause (`Shield._dead_end_cause`),
+and the plan still runs, uncertified.
 """
 
 from __future__ import annotations
