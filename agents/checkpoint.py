@@ -65,12 +65,6 @@ def save(path: str | os.PathLike, payload: dict) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def _refusal(exc: Exception) -> str:
-    """The one global that torch's weights-only unpickler refused, out of its multi-paragraph message."""
-    found = re.search(r"GLOBAL ([\w.]+)", str(exc)) or re.search(r"Unsupported (?:global|operand)[^\n]*", str(exc))
-    return found.group(1) if found and found.groups() else (found.group(0) if found else type(exc).__name__)
-
-
 def load(path: str | os.PathLike) -> dict:
     """The payload of a checkpoint written by `save` (or by this project before), read without running code."""
     path = Path(path)
@@ -80,8 +74,12 @@ def load(path: str | os.PathLike) -> dict:
         with torch.serialization.safe_globals(SAFE_NUMPY):
             payload = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        raise CheckpointError(f"refusing checkpoint {path}: it holds a pickled object that is not plain data "
-                              f"({_refusal(exc)})") from None
+        # torch's message runs to several paragraphs; the one global it refused is what the user needs.
+        refused = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        if refused:
+            raise CheckpointError(f"refusing checkpoint {path}: it holds a pickled object that is not plain "
+                                  f"data ({refused.group(1)}), and loading it could run code") from None
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
     except Exception as exc:  # torch raises many types on a corrupt file
         raise CheckpointError(f"cannot read checkpoint {path}: {type(exc).__name__}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:

@@ -66,6 +66,36 @@ def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
                          nn.Linear(hidden, n_out))
 
 
+def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(table, idx) with table[idx] bit-for-bit equal to `rows`, table in order of first appearance.
+
+    Rows are grouped by a 64-bit hash of their bits (a sort of 8-byte keys, much
+    faster than np.unique(axis=0) on a replay buffer), then checked against
+    their group's first row; a hash collision, never seen in practice, falls
+    back to np.unique.
+    """
+    words = np.ascontiguousarray(rows).view(np.uint32).astype(np.uint64)
+    multipliers = (np.arange(words.shape[1], dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)) | np.uint64(1)
+    keys = (words * multipliers).sum(axis=1, dtype=np.uint64)
+    keys ^= keys >> np.uint64(29)
+    order = np.argsort(keys, kind="stable")  # stable: each group starts with its first appearance
+    starts = np.flatnonzero(np.r_[True, keys[order][1:] != keys[order][:-1]])
+    group = np.cumsum(np.r_[False, keys[order][1:] != keys[order][:-1]])
+    first = order[starts]  # first appearance of each group
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))
+    idx = np.empty(len(rows), np.int64)
+    idx[order] = rank[group]
+    table = rows[np.sort(first)]
+    if np.array_equal(table[idx].view(np.uint32), np.ascontiguousarray(rows).view(np.uint32)):
+        return table, idx
+    unique, first, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return unique[order], rank[inverse.reshape(-1)]
+
+
 class ReplayBuffer:
     """A ring buffer of (obs, action, reward, next_obs, terminated) in numpy."""
 
@@ -101,15 +131,10 @@ class ReplayBuffer:
         small enough to commit and carry to another machine.
         """
         n = self.size
-        both = np.concatenate([self.obs[:n], self.next_obs[:n]])
-        table, first, inverse = np.unique(both, axis=0, return_index=True, return_inverse=True)
-        order = np.argsort(first, kind="stable")
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order))
-        idx = rank[inverse.reshape(-1)].astype(np.int64)
+        table, idx = unique_rows(np.concatenate([self.obs[:n], self.next_obs[:n]]))
         obs_idx, next_idx = idx[:n], idx[n:]
         buf = io.BytesIO()
-        np.savez_compressed(buf, table=table[order], obs_step=np.diff(obs_idx, prepend=0),
+        np.savez_compressed(buf, table=table, obs_step=np.diff(obs_idx, prepend=0),
                             next_offset=next_idx - obs_idx, actions=self.actions[:n].astype(np.uint8),
                             rewards=self.rewards[:n], terminated=self.terminated[:n].astype(np.bool_))
         return {"capacity": self.capacity, "size": n, "pos": self.pos, "npz": buf.getvalue()}
