@@ -52,7 +52,12 @@ def sample_states(n: int, seed: int, shielded: bool = False) -> list[tuple]:
 
 def decision_path(cert) -> str:
     """How far a decision had to go: the proposed action's nominal roll-out certified, the proposed
-    action certified with a correction, another action certified, or no candidate certified."""
+    action certified with a correction, another action certified, or no candidate certified (then
+    the remembered plan certified, a backup, or not, a dead end). The states here are copies, on
+    which the shield has no plan to fall back on."""
+    outcome = getattr(cert, "outcome", None)
+    if outcome in ("backup", "dead_end"):
+        return outcome
     if not cert.certified:
         return "uncertified"
     if len(cert.candidates) > 1:
@@ -83,7 +88,7 @@ def bench_decisions(states, configs) -> dict:
         key = f"{c[0]}_T{c[1]}"
         out[key] = {"decision_ms_p50": float(np.median(decide[c])), "decision_ms_p99": float(np.percentile(decide[c], 99))}
         by_path = {}
-        for path in ("nominal", "proposed_corrected", "other_action", "uncertified"):
+        for path in ("nominal", "proposed_corrected", "other_action", "backup", "dead_end", "uncertified"):
             ms = [t for t, q in zip(decide[c], paths[c]) if q == path]
             if ms:
                 by_path[path] = {"decisions": len(ms), "ms_p50": float(np.median(ms)), "ms_max": float(np.max(ms))}

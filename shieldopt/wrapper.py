@@ -22,7 +22,7 @@ class ShieldWrapper(gymnasium.Wrapper):
         self.last_decision = None
 
     def reset(self, **kwargs):
-        self.shield.reset()
+        self.shield.reset()  # a new episode: the shield forgets the plan it remembered
         self.last_decision = None
         return self.env.reset(**kwargs)
 
