@@ -64,11 +64,12 @@ def _certified_states(seeds, every):
     return found
 
 
+@pytest.mark.slow  # about 40 certified states, each run on for 30 s
 def test_from_certified_states_the_plan_keeps_every_gap_for_30_s():
     # The certified plan, continuation included, run for 30 s by highway-env's own drivers (the
     # nominal IDM/MOBIL model that the shield's model mirrors), every vehicle on the road moving.
-    states = _certified_states(seeds=(11, 12), every=8)
-    assert len(states) >= 8
+    states = _certified_states(seeds=(11, 12, 13), every=4)
+    assert len(states) >= 30
     for env, cert, shield in states:
         spec, s = shield.predictor.spec, shield.settings
         plan = cert["plan"]
