@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import io
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
@@ -19,20 +19,21 @@ from torch.nn import functional as F
 
 @dataclass(frozen=True)
 class SACDConfig:
-    """Hyperparameters: the paper's Table II where it gives them, except the update cost (below).
+    """Hyperparameters: the paper's Table II where it gives them (SPEC §4), the update cost included.
 
     The update cost is set by three knobs: an update every `update_every` env
-    steps (all workers together), of `gradient_steps` gradient steps on
-    minibatches of `batch_size`. The paper's 256 every 4 steps costs about
-    5 ms of learner time per env step (one update of batch 256 is ~20 ms on
-    one core here), as much as the whole shielded env step will cost once it is
-    fast, so on the 2-core machine it would halve the rate. The default keeps
-    the paper's replay ratio of gradient steps per env step in halves: batch
-    128, one step every 4 env steps, which samples each transition 32 times per
-    256 env steps instead of 64 and costs about half. `PAPER` restores Table II.
+    steps (counted over all workers), of `gradient_steps` gradient steps on
+    minibatches of `batch_size`. The defaults are the paper's, 256 every 4 steps
+    with one gradient step: measured on one core here, an update costs about
+    11 ms of CPU at batch 256 and 7.6 ms at 128, so the paper's rate is about
+    2.8 ms per env step against about 12 ms for the shielded hard-mode env step
+    (T_n = 7), and it runs while the env workers simulate. Halving the batch
+    would buy about 6% more env steps per second for half the replayed
+    transitions, too little to depart from the paper by default; the knobs are
+    there for runs that want it. `PAPER` pins Table II whatever the defaults.
     """
 
-    batch_size: int = 128  # minibatch [transitions]; the paper's is 256
+    batch_size: int = 256  # minibatch [transitions]
     buffer_size: int = 500_000  # replay memory [transitions]
     gamma: float = 0.99  # discount
     start_steps: int = 1000  # uniform-random actions before learning [env steps]
@@ -57,8 +58,10 @@ class SACDConfig:
         return cls(**{k: v for k, v in d.items() if k in known})
 
 
-# The paper's Table II: batch 256, an update of one gradient step every 4 env steps.
-PAPER = replace(SACDConfig(), batch_size=256, update_every=4, gradient_steps=1)
+# The paper's Table II: batch 256, memory 5e5, γ 0.99, 1000 start steps, one gradient step every 4 env
+# steps, a hard target update every 8000 steps.
+PAPER = SACDConfig(batch_size=256, buffer_size=500_000, gamma=0.99, start_steps=1000, update_every=4,
+                   gradient_steps=1, target_update_every=8000)
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:

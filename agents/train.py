@@ -30,6 +30,7 @@ import csv
 import io
 import json
 import sys
+import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -153,6 +154,7 @@ class Run:
         self.rows: list[dict] = self.state["rows"] if self.state else []
         self.evaluator = Evaluator(cfg.spec, cfg.eval_seeds(), background=cfg.eval_in_worker)
         self.logs = [EpisodeLog(self.rows) for _ in range(cfg.workers)]
+        self.eval_wait_s = 0.0  # time training waited for periodic evaluations: what they stall it by
 
     def initial_weights(self) -> dict | None:
         """The saved model of a resumed run, or the curriculum's starting weights, or None."""
@@ -184,11 +186,15 @@ class Run:
             self.episode += 1
             self.logs[worker].close(self.step, self.episode, info)
             if self.episode % self.cfg.eval_every_episodes == 0:
+                t0 = time.perf_counter()
                 self.evaluator.submit(payload(), self.step, self.episode)
+                self.eval_wait_s += time.perf_counter() - t0
 
     def collect_evaluations(self, wait: bool = False) -> None:
+        t0 = time.perf_counter()
         for step, episode, result in self.evaluator.poll(wait):
             self.rows.append(evaluation_row(step, episode, result))
+        self.eval_wait_s += time.perf_counter() - t0
 
     def save(self, extra: dict) -> None:
         self.collect_evaluations()
@@ -198,14 +204,17 @@ class Run:
 
     def finish(self, payload: dict, extra: dict) -> dict:
         """Wait for the evaluations under way, evaluate the final policy, write the last checkpoint and model.pt."""
+        t0, waited = time.perf_counter(), self.eval_wait_s
         self.collect_evaluations(wait=True)
-        self.evaluator.submit(payload, self.step, self.episode)
-        (step, episode, final), = self.evaluator.poll(wait=True)
+        self.eval_wait_s, drain_s = waited, time.perf_counter() - t0  # the end's wait is not a stall of training
+        evaluations = sum(r["kind"] == "eval" for r in self.rows)
+        step, episode, final = self.evaluator.evaluate_now(payload, self.step, self.episode)
         self.rows.append(evaluation_row(step, episode, final))
         self.evaluator.close()
         self.save({**payload, **extra})
         checkpoint.save(self.out / "model.pt", payload)
-        return {"step": self.step, "episode": self.episode, "final_eval": final}
+        return {"step": self.step, "episode": self.episode, "final_eval": final,
+                "periodic_evaluations": evaluations, "eval_wait_s": self.eval_wait_s, "eval_drain_s": drain_s}
 
 
 def crossed(before: int, after: int, every: int) -> int:
@@ -478,7 +487,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000)
     p.add_argument("--paper-settings", action="store_true",
-                   help="SAC-Discrete's update cost as in the paper's Table II (batch 256 every 4 steps)")
+                   help="SAC-Discrete as in the paper's Table II (today's defaults too), before the flags below")
     p.add_argument("--batch-size", type=int, help=f"SAC-Discrete minibatch (default {SACDConfig.batch_size})")
     p.add_argument("--update-every", type=int, help=f"env steps between updates (default {SACDConfig.update_every})")
     p.add_argument("--gradient-steps", type=int, help=f"gradient steps per update (default {SACDConfig.gradient_steps})")

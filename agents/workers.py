@@ -158,7 +158,11 @@ class WorkerError(RuntimeError):
 
 
 class _Process:
-    """An object built and called in a spawned process; `call_async` then `result` overlaps work."""
+    """An object built and called in a started process; `call_async` then `result` overlaps work.
+
+    Calls may be sent before the build has finished: the worker answers them
+    in order, so nothing waits for a start-up unless it needs the answer.
+    """
 
     def __init__(self, build: Callable[[], Any], uses_torch: bool = False) -> None:
         method = "fork" if sys.platform == "linux" and not uses_torch else "spawn"
@@ -167,7 +171,22 @@ class _Process:
         self.proc = ctx.Process(target=_serve, args=(child, build, uses_torch), daemon=True)
         self.proc.start()
         child.close()
-        self.pending = True  # the build's answer
+        self.building = True  # the build's answer is still to be read
+        self.pending = False  # a call's answer is still to be read
+
+    def _receive(self):
+        try:
+            status, value = self.conn.recv()
+        except EOFError:
+            raise WorkerError(f"worker process {self.proc.pid} died (exit code {self.proc.exitcode})") from None
+        if status == "error":
+            raise WorkerError(f"worker process {self.proc.pid} failed: {value.strip().splitlines()[-1]}")
+        return value
+
+    def _built(self) -> None:
+        if self.building:
+            self.building = False
+            self._receive()
 
     def call_async(self, name: str, *args) -> None:
         if self.pending:
@@ -176,16 +195,17 @@ class _Process:
         self.pending = True
 
     def ready(self) -> bool:
+        """Whether the answer of the call under way has arrived (without waiting for it)."""
+        if self.building:
+            if not self.conn.poll():
+                return False
+            self._built()
         return self.pending and self.conn.poll()
 
     def result(self):
-        try:
-            status, value = self.conn.recv()
-        except EOFError:
-            raise WorkerError(f"worker process {self.proc.pid} died (exit code {self.proc.exitcode})") from None
+        self._built()
+        value = self._receive()
         self.pending = False
-        if status == "error":
-            raise WorkerError(f"worker process {self.proc.pid} failed: {value.strip().splitlines()[-1]}")
         return value
 
     def call(self, name: str, *args):
@@ -195,10 +215,10 @@ class _Process:
     def close(self) -> None:
         if self.proc.is_alive():
             try:
-                if self.pending:
-                    self.result()
+                if self.pending or self.building:
+                    self.result() if self.pending else self._built()
                 self.call("close")
-            except (WorkerError, OSError, BrokenPipeError):
+            except (WorkerError, OSError):
                 pass
             self.proc.join(timeout=10)
             if self.proc.is_alive():
@@ -369,6 +389,13 @@ class Evaluator:
                 self._target().call_async("evaluate", self.queue[0][2], self.seeds)
         done, self.done = self.done, []
         return done
+
+    def evaluate_now(self, payload: dict, step: int, episode: int) -> tuple[int, int, dict]:
+        """Evaluate after everything queued, and wait: in the worker if it runs, else here, sparing its start."""
+        if self.background and self._worker is None:
+            return step, episode, _EvalBuilder(self.spec)().evaluate(payload, self.seeds)
+        self.submit(payload, step, episode)
+        return self.poll(wait=True)[-1]
 
     def pending(self) -> list[dict]:
         return [{"step": s, "episode": e, "payload": p} for s, e, p in self.queue]

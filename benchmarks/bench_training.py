@@ -15,6 +15,7 @@ on a shared machine it is the steadier of the two.
                                 update cost
   sacd, ppo                     today's defaults (`python -m agents.train` without flags)
   sacd_paper                    today's code with the paper's update cost (--paper-settings)
+  sacd_single                   today's code on the old path: --workers 1 --eval-inline --paper-settings
   sacd_eval, sacd_eval_inline   today's defaults with periodic evaluation, in its
                                 worker and inline: 2 evaluation episodes every 10
                                 training episodes, the paper's ratio of evaluation
@@ -50,6 +51,7 @@ CONFIGS = {
     "sacd_baseline": ("baseline", {"algo": "sacd"}, {}),
     "sacd": ("current", {"algo": "sacd"}, {}),
     "sacd_paper": ("current", {"algo": "sacd"}, {"paper": True}),
+    "sacd_single": ("current", {"algo": "sacd", "workers": 1, "eval_in_worker": False}, {"paper": True}),
     "sacd_eval": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2}, {}),
     "sacd_eval_inline": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2,
                                      "eval_in_worker": False}, {}),
@@ -75,6 +77,8 @@ if __name__ == "__main__":  # not in the spawned env workers, which import this 
     cpu = sum(getattr(c1, f) - getattr(c0, f) for f in ("user", "system", "children_user", "children_system"))
     evals = sum(1 for _ in open(cfg.out + "/metrics.csv") if _.startswith("eval,"))
     print(json.dumps({"steps": result["step"], "seconds": seconds, "cpu_seconds": cpu, "evaluations": evals,
+                      "eval_wait_s": result.get("eval_wait_s"), "eval_drain_s": result.get("eval_drain_s"),
+                      "periodic_evaluations": result.get("periodic_evaluations"),
                       "episodes": result["episode"]}))
 """
 
@@ -142,8 +146,13 @@ def main(argv=None) -> int:
     if "sacd" in rate:
         for name in ("sacd_eval", "sacd_eval_inline"):
             if name in rate:
-                # Fraction of training throughput lost to evaluating 2 episodes every 10 training episodes.
-                result[f"{name}_cost"] = 1 - rate[name] / rate["sacd"]
+                # Throughput and CPU per step lost to evaluating 2 episodes every 10 training episodes, and
+                # the time training waited for each evaluation (the stall).
+                result[f"{name}_cost"] = {
+                    "throughput_loss": 1 - rate[name] / rate["sacd"],
+                    "extra_cpu_ms_per_step": cpu[name] - cpu["sacd"],
+                    "wait_s_per_evaluation": float(np.median([r["eval_wait_s"] / max(1, r["periodic_evaluations"])
+                                                              for r in runs[name]]))}
     result["provenance"] = provenance()
     if args.out:
         atomic_write_json(args.out, result)
