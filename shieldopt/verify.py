@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from shieldopt.io import atomic_write_json, publish
 from shieldopt.policy import MLPPolicy
 from shieldopt.provenance import provenance
 from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
-from shieldopt.scenario import MODES
+from shieldopt.scenario import DRIVER_KINDS, MODES
 from shieldopt.shield import Shield
 from shieldopt.stats import wilson_interval
 from shieldopt.wrapper import ShieldWrapper
@@ -48,6 +49,7 @@ class VerifyConfig:
     out: Path = DEFAULT_OUT
     recheck: bool = True
     tolerance: float = DEFAULT_TOLERANCE  # [m]
+    drivers: str = "nominal"  # the HDVs' parameters: highway-env's, or drawn from the family (SPEC §6.3)
 
     def __post_init__(self) -> None:
         bad_modes = [m for m in self.modes if m not in MODES]
@@ -61,6 +63,8 @@ class VerifyConfig:
             raise ValueError(f"unknown shield {self.shield!r}; expected one of {list(SHIELDS)}")
         if self.seed < 0:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
+        if self.drivers not in DRIVER_KINDS:
+            raise ValueError(f"unknown drivers {self.drivers!r}; expected one of {list(DRIVER_KINDS)}")
 
 
 def load_policy(spec: str) -> Policy:
@@ -135,10 +139,11 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
         raise
     summary = {
         "shield": cfg.shield, "horizon": cfg.horizon, "policy": cfg.policy, "seed": cfg.seed,
-        "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
+        "drivers": cfg.drivers, "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
         "lateral_tolerance": LATERAL_TOLERANCE, "rechecked": cfg.recheck,
         "modes": modes,
         "violations": int(sum(m["violations"] for m in modes.values())),
+        "dead_ends": int(sum(m["dead_ends"] for m in modes.values())),
         "provenance": provenance(),
     }
     atomic_write_json(cfg.out / "summary.json", summary)
@@ -146,14 +151,14 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
 
 
 def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict:
-    env = make_env(mode)
+    env = make_env(mode, drivers=cfg.drivers)
     if cfg.shield != "none":
         shield = Shield(cfg.shield, cfg.horizon)
         rec.lateral_margin = shield.settings.lateral_margin
         env = ShieldWrapper(env, shield, on_decision=rec.on_decision)
     reset_seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
     rec.mode, rec.decisions = mode, []
-    speeds, lengths, crashes, successes, hdv = [], [], 0, 0, 0
+    speeds, lengths, crashes, successes, hdv, step_limit = [], [], 0, 0, 0, 0
     types: dict[str, int] = {}
     for episode, seed in enumerate(reset_seeds):
         rec.episode, rec.seed = episode, seed
@@ -171,6 +176,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         lengths.append(steps)
         crashes += int(info["crashed"])
         successes += int(info["success"])
+        step_limit += int(truncated and not terminated)
         hdv += info["hdv_collisions"]
         kind = classify_collision(env)
         if kind:
@@ -189,9 +195,10 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         "collision_types": types,
         "avg_speed": float(np.mean(speeds)) if speeds else None,
         "success_rate": successes / n, "mean_length": float(np.mean(lengths)),
+        "step_limit_episodes": step_limit,
         "hdv_collisions": hdv,
         "decisions": len(d), "interventions": sum(r["intervened"] for r in d),
-        "certified": len(certified),
+        "certified": len(certified), **outcome_counts(d),
         "violations": sum(1 for r in d if r.get("recheck", {}).get("violated")),
         "min_margin": min(margins) if margins else None,
         "solve_ms_p50": float(np.percentile(solve, 50)) if solve else None,
@@ -199,24 +206,33 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     }
 
 
+def outcome_counts(decisions: list[dict]) -> dict:
+    """How the decisions were reached (certificate.py's `outcome`), and the dead ends by cause."""
+    outcomes = Counter(r.get("outcome", "certified") for r in decisions)
+    causes = Counter((r.get("dead_end") or {}).get("cause", "unknown") for r in decisions
+                     if r.get("outcome") == "dead_end")
+    return {"outcomes": dict(outcomes), "backups": outcomes.get("backup", 0),
+            "dead_ends": outcomes.get("dead_end", 0), "dead_end_causes": dict(causes)}
+
+
 def format_table(summary: dict) -> str:
     head = (f"shield={summary['shield']} horizon={summary['horizon']} policy={summary['policy']} "
-            f"seed={summary['seed']} tolerance=max({summary['tolerance']} m, "
+            f"drivers={summary['drivers']} seed={summary['seed']} tolerance=max({summary['tolerance']} m, "
             f"{summary['relative_tolerance']:.0%} of the margin), lateral {summary['lateral_tolerance']} m"
             f"{'' if summary['rechecked'] else ', NOT re-checked'}")
     cols = ["mode", "episodes", "collisions (rate, 95% CI)", "avg speed", "decisions", "interventions",
-            "certified", "min margin", "violations", "solve p50/p99 ms"]
+            "certified", "backups", "dead ends", "min margin", "violations", "solve p50/p99 ms"]
     rows = []
     for mode, m in summary["modes"].items():
         lo, hi = m["collision_ci95"]
         rows.append([
             mode, str(m["episodes"]), f"{m['collisions']} ({m['collision_rate']:.2f}, {lo:.2f}-{hi:.2f})",
             f"{m['avg_speed']:.2f}" if m["avg_speed"] is not None else "-", str(m["decisions"]),
-            str(m["interventions"]), str(m["certified"]),
+            str(m["interventions"]), str(m["certified"]), str(m["backups"]), str(m["dead_ends"]),
             f"{m['min_margin']:.2f}" if m["min_margin"] is not None else "-", str(m["violations"]),
             f"{m['solve_ms_p50']:.2f}/{m['solve_ms_p99']:.2f}" if m["solve_ms_p50"] is not None else "-",
         ])
     widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
     line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
     return "\n".join([head, line(cols), line(["-" * w for w in widths]), *map(line, rows),
-                      f"certificate violations: {summary['violations']}"])
+                      f"certificate violations: {summary['violations']}, dead ends: {summary['dead_ends']}"])

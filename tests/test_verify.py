@@ -17,7 +17,8 @@ from shieldopt.recheck import RecheckResult, recheck
 from shieldopt.shield import Shield
 
 SUMMARY_KEYS = {"episodes", "collisions", "collision_rate", "collision_ci95", "avg_speed", "decisions",
-                "interventions", "certified", "violations", "min_margin", "solve_ms_p50", "solve_ms_p99"}
+                "interventions", "certified", "violations", "min_margin", "solve_ms_p50", "solve_ms_p99",
+                "outcomes", "backups", "dead_ends", "dead_end_causes", "step_limit_episodes"}
 
 
 def one_error_line(capsys) -> str:
@@ -75,6 +76,7 @@ def test_a_violated_certificate_exits_1(tmp_path, monkeypatch):
     (["--policy", "no/such/file.pt"], "no such file"),
     (["--shield", "magic"], "invalid choice"),
     (["--tolerance", "nan"], "tolerance"),
+    (["--drivers", "aggressive"], "invalid choice"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, fragment):
     assert main(["verify", "--out", str(tmp_path), *args]) == 2
@@ -195,3 +197,31 @@ def test_a_traced_refutation_holds_now(seed, step):
         assert not (terminated or truncated)
     cert, result = checked[0]
     assert cert["certified"] and not result.violated
+
+
+def test_outcome_counts_count_backups_and_dead_ends_by_cause():
+    rows = [{"outcome": "certified"}, {"outcome": "backup"}, {"outcome": "backup"},
+            {"outcome": "dead_end", "dead_end": {"cause": "neighbour_error"}},
+            {"outcome": "dead_end", "dead_end": {"cause": "neighbour_error"}},
+            {"outcome": "dead_end", "dead_end": {"cause": "bad_state"}}, {"outcome": "uncertified"}]
+    counts = verify_mod.outcome_counts(rows)
+    assert counts["backups"] == 2 and counts["dead_ends"] == 3
+    assert counts["dead_end_causes"] == {"neighbour_error": 2, "bad_state": 1}
+    assert counts["outcomes"] == {"certified": 1, "backup": 2, "dead_end": 3, "uncertified": 1}
+
+
+def test_verify_drives_among_the_family_when_asked(tmp_path, capsys, monkeypatch):
+    made = []
+
+    def recording_make_env(mode, **config):
+        env = shieldopt.make_env(mode, **config)
+        made.append(env)
+        return env
+
+    monkeypatch.setattr(verify_mod, "make_env", recording_make_env)
+    code = main(["verify", "--mode", "easy", "--episodes", "1", "--policy", "idle", "--drivers", "family",
+                 "--out", str(tmp_path), "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code in (0, 1) and summary["drivers"] == "family"
+    hdvs = made[0].unwrapped.road.vehicles[1:]
+    assert hdvs and all("TIME_WANTED" in vars(v) for v in hdvs)  # each HDV drew its own parameters
