@@ -126,8 +126,18 @@ class _Local:
         self.env.close()
 
 
-def _serve(conn, build: Callable[[], Any], uses_torch: bool) -> None:
-    """A worker's loop: call methods of the object `build()` returns, by name, until told to close."""
+# The learner's ends of the workers' pipes. A forked worker closes its copies, or a pipe would never
+# report its learner's death to its worker (the worker itself would still hold the other end open).
+_LEARNER_ENDS: list = []
+
+
+def _serve(conn, build: Callable[[], Any], uses_torch: bool, learner: int) -> None:
+    """A worker's loop: call methods of the object `build()` returns, by name, until told to close.
+
+    It also ends when the learner process `learner` is gone, killed or not.
+    """
+    for end in _LEARNER_ENDS:
+        end.close()
     if uses_torch:
         import torch
 
@@ -140,8 +150,11 @@ def _serve(conn, build: Callable[[], Any], uses_torch: bool) -> None:
         return
     while True:
         try:
+            while not conn.poll(1.0):
+                if os.getppid() != learner:
+                    return
             name, args = conn.recv()
-        except EOFError:
+        except (EOFError, OSError):
             return
         if name == "close":
             getattr(target, "close", lambda: None)()
@@ -168,7 +181,8 @@ class _Process:
         method = "fork" if sys.platform == "linux" and not uses_torch else "spawn"
         ctx = mp.get_context(method)
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_serve, args=(child, build, uses_torch), daemon=True)
+        self.proc = ctx.Process(target=_serve, args=(child, build, uses_torch, os.getpid()), daemon=True)
+        _LEARNER_ENDS.append(self.conn)
         self.proc.start()
         child.close()
         self.building = True  # the build's answer is still to be read
@@ -225,6 +239,8 @@ class _Process:
                 self.proc.kill()
                 self.proc.join()
         self.conn.close()
+        if self.conn in _LEARNER_ENDS:
+            _LEARNER_ENDS.remove(self.conn)
 
 
 class EnvWorkers:

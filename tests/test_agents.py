@@ -84,6 +84,21 @@ def test_tiny_training_saves_and_loads(tmp_path, algo, shield, workers):
     assert config["seed_streams"]["train"]["purpose"] == "train" and len(config["seed_streams"]["eval"]["seeds"]) == 1
 
 
+def _processes_mentioning(text: str) -> list[int]:
+    """Live processes whose command line contains `text` (forked workers keep their learner's)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                if text.encode() in f.read() and os.getpid() != int(entry):
+                    with open(f"/proc/{entry}/stat") as st:
+                        if st.read().rsplit(")", 1)[1].split()[0] != "Z":  # not a zombie
+                            found.append(int(entry))
+        except (OSError, ValueError):
+            continue
+    return found
+
+
 def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     """Kill a run with two env workers after a checkpoint; --resume continues its counters and its buffer."""
     args = [sys.executable, "-m", "agents.train", "--shield", "none", "--mode", "easy", "--steps", "600",
@@ -98,6 +113,11 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     time.sleep(0.5)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
+    # Its env workers notice that the learner is gone and end too.
+    deadline = time.time() + 30
+    while time.time() < deadline and _processes_mentioning(str(tmp_path)):
+        time.sleep(0.5)
+    assert not _processes_mentioning(str(tmp_path)), "orphaned worker processes"
     state = checkpoint.load(ckpt)  # never half-written
     killed_at = state["step"]
     assert killed_at % 100 == 0 and 0 < killed_at < 600
