@@ -173,7 +173,8 @@ class Run:
                              "split": f"worker w of {cfg.workers} plays episodes w, w + {cfg.workers}, ..."},
                    "eval": {**seed_streams.describe("eval", cfg.mode, EVAL_SEED), "seeds": cfg.eval_seeds()}}
         atomic_write_json(self.out / "config.json", {**_jsonable(cfg), "resumed_at_step": self.resumed_at,
-                                                     "seed_streams": streams, **extra})
+                                                     "seed_streams": streams, "torch_threads": torch.get_num_threads(),
+                                                     **extra})
 
     def resubmit_pending(self) -> None:
         for p in (self.state or {}).get("pending_evals", []):
@@ -238,8 +239,10 @@ def _spaces(cfg: TrainConfig) -> tuple[int, int]:
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
     """Train `cfg.algo`; returns the step and episode counters and the final evaluation."""
-    if cfg.workers > 1:
-        torch.set_num_threads(1)  # the cores belong to the env workers; the learner's matrices are small
+    # One thread: the cores belong to the env workers (or to the env in this process), and the learner's
+    # matrices are small. With torch's default of one thread per core, its idle threads spin between
+    # operations and, on this shared 2-core machine, took 5-15 times the CPU per env step.
+    torch.set_num_threads(1)
     if cfg.algo in SB3_ALGOS:
         return train_sb3(cfg, resume, progress)
     if cfg.algo == "acktr":

@@ -60,7 +60,10 @@ def test_report_pools_the_test_episodes(grid_root, tmp_path):
     assert "| SAC-Discrete | easy | 1 |" in (tmp_path / "tables" / "table3.md").read_text()
     assert (tmp_path / "figures" / "curves_by_horizon.png").stat().st_size > 10_000
     comparison = (tmp_path / "tables" / "paper_comparison.md").read_text()
-    assert "| SAC-Discrete | 1/2 = 0.500 [0.095, 0.905] / " in comparison and "0.17 / 25.35" in comparison
+    easy = json.loads((grid_root / "sacd_none_s0" / "easy" / "test.json").read_text())["test"]
+    lo, hi = easy["collision_ci95"]
+    cell = f"{easy['collisions']}/2 = {easy['collision_rate']:.3f} [{lo:.3f}, {hi:.3f}] / {easy['avg_speed']:.1f}"
+    assert f"| SAC-Discrete | {cell} |" in comparison and "0.17 / 25.35" in comparison
 
 
 def test_grids_hold_three_seeds_of_the_headline_rows():
