@@ -23,14 +23,13 @@ class SACDConfig:
 
     The update cost is set by three knobs: an update every `update_every` env
     steps (counted over all workers), of `gradient_steps` gradient steps on
-    minibatches of `batch_size`. The defaults are the paper's, 256 every 4 steps
-    with one gradient step: measured on one core here, an update costs about
-    11 ms of CPU at batch 256 and 7.6 ms at 128, so the paper's rate is about
-    2.8 ms per env step against about 12 ms for the shielded hard-mode env step
-    (T_n = 7), and it runs while the env workers simulate. Halving the batch
-    would buy about 6% more env steps per second for half the replayed
-    transitions, too little to depart from the paper by default; the knobs are
-    there for runs that want it. `PAPER` pins Table II whatever the defaults.
+    minibatches of `batch_size`. The defaults are the paper's (256 every 4
+    steps, one gradient step), since SPEC §4 makes the paper's numbers the
+    defaults. On one core an update of 256 costs about 1.5 times one of 128, and
+    at the paper's rate the updates take roughly a fifth of the CPU of a
+    shielded hard-mode step; they run while the env workers simulate.
+    `--batch-size 128` or a larger `--update-every` buys env steps per second
+    with less learning per step. `PAPER` pins Table II whatever the defaults.
     """
 
     batch_size: int = 256  # minibatch [transitions]

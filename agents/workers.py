@@ -409,7 +409,11 @@ class Evaluator:
     def evaluate_now(self, payload: dict, step: int, episode: int) -> tuple[int, int, dict]:
         """Evaluate after everything queued, and wait: in the worker if it runs, else here, sparing its start."""
         if self.background and self._worker is None:
-            return step, episode, _EvalBuilder(self.spec)().evaluate(payload, self.seeds)
+            target = _EvalBuilder(self.spec)()
+            try:
+                return step, episode, target.evaluate(payload, self.seeds)
+            finally:
+                target.close()
         self.submit(payload, step, episode)
         return self.poll(wait=True)[-1]
 

@@ -14,8 +14,8 @@ on a shared machine it is the steadier of the two.
                                 the learner's process, the paper's SAC-Discrete
                                 update cost
   sacd, ppo                     today's defaults (`python -m agents.train` without flags)
-  sacd_paper                    today's code with the paper's update cost (--paper-settings)
-  sacd_single                   today's code on the old path: --workers 1 --eval-inline --paper-settings
+  sacd_b128                     today's defaults with half the paper's minibatch (--batch-size 128)
+  sacd_single                   today's code on the old path: --workers 1 --eval-inline
   sacd_eval, sacd_eval_inline   today's defaults with periodic evaluation, in its
                                 worker and inline: 2 evaluation episodes every 10
                                 training episodes, the paper's ratio of evaluation
@@ -50,8 +50,8 @@ COMMON = {"shield": "optimisation", "horizon": 7, "mode": "hard", "seed": 0, "ev
 CONFIGS = {
     "sacd_baseline": ("baseline", {"algo": "sacd"}, {}),
     "sacd": ("current", {"algo": "sacd"}, {}),
-    "sacd_paper": ("current", {"algo": "sacd"}, {"paper": True}),
-    "sacd_single": ("current", {"algo": "sacd", "workers": 1, "eval_in_worker": False}, {"paper": True}),
+    "sacd_b128": ("current", {"algo": "sacd"}, {"sacd": {"batch_size": 128}}),
+    "sacd_single": ("current", {"algo": "sacd", "workers": 1, "eval_in_worker": False}, {}),
     "sacd_eval": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2}, {}),
     "sacd_eval_inline": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2,
                                      "eval_in_worker": False}, {}),
@@ -67,8 +67,7 @@ from agents import sacd as sacd_module
 from agents.train import TrainConfig, train
 if __name__ == "__main__":  # not in the spawned env workers, which import this file too
     spec = json.loads(sys.argv[1])
-    base = getattr(sacd_module, "PAPER", None) if spec.pop("paper", False) else None
-    sacd = replace(base or sacd_module.SACDConfig(), start_steps=spec.pop("start_steps"))
+    sacd = replace(sacd_module.SACDConfig(), start_steps=spec.pop("start_steps"), **spec.pop("sacd", {}))
     cfg = TrainConfig(**spec, sacd=sacd)
     t0, c0 = time.perf_counter(), os.times()
     result = train(cfg, progress=False)
