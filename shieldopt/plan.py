@@ -70,7 +70,7 @@ class Plan:
     # For the memory only: where and when the plan starts, and what it predicted.
     road: object = field(default=None, repr=False, compare=False)  # weakref to the env's road
     sim_step: int = field(default=0, repr=False, compare=False)  # env.steps at the decision
-    neighbours: list = field(default_factory=list, repr=False, compare=False)  # the modelled vehicles
+    neighbours: list = field(default_factory=list, repr=False, compare=False)  # the modelled vehicles (the snapshot's list)
     rollout: object = field(default=None, repr=False, compare=False)  # its model.Prediction, branches included
 
     def to_dict(self) -> dict:
@@ -87,7 +87,7 @@ class Plan:
         """The plan that starts at env's present decision."""
         base = env.unwrapped
         return cls(action, [float(x) for x in correction], braking, certified_at, shift, road=weakref.ref(base.road),
-                   sim_step=int(base.steps), neighbours=list(neighbours), rollout=rollout)
+                   sim_step=int(base.steps), neighbours=neighbours, rollout=rollout)
 
     def steps_since(self, env, steps_per_action: int) -> int | None:
         """Policy steps from this plan's start to env's present state; None if env is not on this

@@ -202,14 +202,16 @@ class Shield:
         s = self.settings
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps = pred.gaps
-        slack, constrained = self.terminal_slack(pred, overlap)
+        # The ego's roll-out, so its stopping distance, is the same in every branch.
+        stop_lead = stopping_distance(float(pred.terminal[0]), s.a_min, self.predictor.spec)[0]
+        slack, constrained = self.terminal_slack(pred, overlap, stop_lead)
         turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
         stops_unseen = turned and bool(self.stops_unseen(pred).any())
         for b in pred.branches:
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
-            b_slack, b_constrained = self.terminal_slack(b, b_overlap)
+            b_slack, b_constrained = self.terminal_slack(b, b_overlap, stop_lead)
             slack = np.where(constrained & b_constrained, np.minimum(slack, b_slack),
                              np.where(b_constrained, b_slack, slack))
             constrained = constrained | b_constrained
@@ -232,7 +234,7 @@ class Shield:
         terminal_ok = not stops_unseen and not (constrained & ~(slack >= -1e-6)).any()  # NaN fails
         return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps)
 
-    def terminal_slack(self, pred: Prediction, overlap: np.ndarray):
+    def terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float | None = None):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
 
         Objects near the ego at the end (still overlapping it laterally, on its target lane, or
@@ -243,12 +245,14 @@ class Shield:
           start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
           v_e²/2b_e less than the continuation's travel.
           A follower already behind on the ego's lane is IDM's business, as on any road.
+        `stop_lead`, optional: D(v_e), if already worked out.
         """
         s = self.settings
         terminal = pred.terminal.tolist()
         v_e = terminal[0]
         stop_e = v_e ** 2 / (2 * -s.a_min)
-        stop_lead = stopping_distance(v_e, s.a_min, self.predictor.spec)[0]
+        if stop_lead is None:
+            stop_lead = stopping_distance(v_e, s.a_min, self.predictor.spec)[0]
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
