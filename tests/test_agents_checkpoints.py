@@ -66,6 +66,7 @@ OLD = sorted(glob.glob(str(ROOT / "results" / "**" / "*.pt"), recursive=True)) +
     sorted(glob.glob(str(ROOT / "shieldopt" / "data" / "*.pt")))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not OLD, reason="no committed checkpoints in this checkout")
 def test_the_committed_checkpoints_still_load():
     for path in OLD:
