@@ -66,8 +66,8 @@ class ShieldSettings:
     sqp_iterations: int = 2  # QP solves per candidate, each re-linearised at the last solution
     backoff: float = 0.2  # the QP asks this much more than the re-check needs, for linearisation error [m]
     tie_tolerance: float = 1e-3  # margins this close count as a tie, broken by preference [m]
-    # On the benchmark's 400 states, 2 of 474 solved QPs took more than 400 iterations, and the 8
-    # that ran to 1,000 unsolved held up the slowest decisions by about a millisecond each.
+    # A QP that needs more than a few hundred iterations rarely solves at all; the cap bounds the
+    # slowest decisions (results/benchmarks/qp.json has the iteration counts).
     osqp_max_iter: int = 400
     osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
 
@@ -277,7 +277,7 @@ class Shield:
         next lane that the traffic there does not see. Such a follower will not brake for
         the ego, so no stopping distance makes the stop safe: the terminal condition fails.
         Typically a slow lane change, turned hard, stopped short of a queue with a corner in
-        the lane it left (hard env seed 100055). The ego's stop: braking at a_min, moving in
+        the lane it left. The ego's stop: braking at a_min, moving in
         y along its final heading (no further than its target lane's centre), keeping its
         turned extent; the follower: on its target lane's centre. Not a row of the QP: no
         acceleration correction turns the ego, but other actions can.
