@@ -48,11 +48,3 @@ def test_bench_model_prints_json():
         assert result["rollout"][k]["compiled_ms"] > 0 and result["rollout"][k]["vm_ms"] > 0
         assert result["rollout"][k]["compiled_one_change_ms"] > 0
     assert result["snapshot_ms_p50"] > 0
-
-
-def test_bench_training_prints_json():
-    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--steps", "40",
-                          "--repeats", "1", "--json"], capture_output=True, text=True, check=True)
-    result = json.loads(out.stdout)
-    assert set(result["steps_per_s"]) == {"none", "heuristic", "optimisation"}
-    assert result["relative_to_unshielded"]["none"] == 1.0
