@@ -1,0 +1,50 @@
+"""results/shield/guarantee.md from the runs of scripts/shield_guarantee.sh.
+
+    python scripts/guarantee_table.py [--dir results/shield/guarantee] [--out results/shield/guarantee.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+COLUMNS = ("drivers", "policy", "episodes", "collisions", "refuted / certified", "dead ends (causes)", "backups",
+           "merge success", "step-limit episodes", "avg speed [m/s]", "interventions / decisions", "code (git)")
+
+
+def row(summary: dict) -> list[str]:
+    (mode, m), = summary["modes"].items()
+    causes = ", ".join(f"{k} {v}" for k, v in sorted(m.get("dead_end_causes", {}).items())) or "-"
+    return [summary.get("drivers", "nominal"), summary["policy"], f"{m['episodes']} {mode}", str(m["collisions"]),
+            f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
+            f"{m['success_rate']:.2f}", str(m.get("step_limit_episodes", "-")), f"{m['avg_speed']:.2f}",
+            f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dir", type=Path, default=Path("results/shield/guarantee"))
+    parser.add_argument("--out", type=Path, default=Path("results/shield/guarantee.md"))
+    args = parser.parse_args(argv)
+    summaries = [json.loads(p.read_text()) for p in sorted(args.dir.glob("*/summary.json"))]
+    if not summaries:
+        print(f"no summary.json under {args.dir}", file=sys.stderr)
+        return 2
+    lines = ["# The certificate as a guarantee: optimisation shield, T_n = 7",
+             "",
+             "Every certificate re-checked against highway-env's vehicle logic from a copy of the state "
+             "(with family drivers, the copy keeps each HDV's sampled parameters). Made by "
+             "`bash scripts/shield_guarantee.sh && python scripts/guarantee_table.py`; each run's command "
+             "is in its summary.json.",
+             "",
+             "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(row(s)) + " |" for s in summaries]
+    args.out.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.out} ({len(summaries)} runs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
