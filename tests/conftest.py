@@ -43,6 +43,16 @@ SLOW_TESTS = {
     "tests/test_experiments.py::test_report_pools_the_test_episodes",
     "tests/test_experiments.py::test_bad_arguments_exit_2",  # subprocess
     "tests/test_provenance.py::test_git_revision_is_the_imported_checkouts_not_the_working_directorys",  # subprocess
+    "tests/test_training_bench.py::test_bench_training_compares_the_defaults_with_the_baseline",
+    "tests/test_backup_plan.py::test_from_certified_states_the_plan_keeps_every_gap_for_30_s",
+    "tests/test_predictor.py::test_the_compiled_model_matches_the_virtual_machine",
+    "tests/test_predictor.py::test_ego_prediction_matches_the_simulator",  # with the next, its fixture's 8 s
+    "tests/test_predictor.py::test_neighbour_prediction_is_close_without_lane_changes",
+    "tests/test_fastsim.py::test_fast_and_stock_episodes_are_identical_over_many_seeds",
+    "tests/test_fastsim.py::test_fast_and_stock_episodes_are_identical_under_the_shields",
+    "tests/test_agents_workers.py::test_evaluation_in_its_worker_gives_the_inline_result",
+    "tests/test_observation.py::test_fast_observation_equals_highway_env",
+    "tests/test_shield.py::test_a_decision_does_not_depend_on_the_ones_before_it",
 }
 
 

@@ -106,7 +106,7 @@ class _NaNAfter(gymnasium.Wrapper):
 
 @pytest.mark.parametrize("policy", ["safe-sacd", "idle"])
 def test_a_nan_observation_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch, policy):
-    monkeypatch.setattr(verify_mod, "make_env", lambda mode: _NaNAfter(shieldopt.make_env(mode)))
+    monkeypatch.setattr(verify_mod, "make_env", lambda mode, **kw: _NaNAfter(shieldopt.make_env(mode, **kw)))
     assert main(["verify", "--mode", "easy", "--episodes", "1", "--policy", policy, "--out", str(tmp_path)]) == 2
     assert "NaN" in one_error_line(capsys)
 
