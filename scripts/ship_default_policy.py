@@ -14,7 +14,9 @@ import json
 import sys
 from pathlib import Path
 
-from shieldopt.io import atomic_write_bytes, atomic_write_json
+import export_policy  # scripts/, beside this file
+
+from shieldopt.io import atomic_write_json
 from shieldopt.provenance import provenance
 from shieldopt.verify import SHIPPED_POLICIES
 
@@ -33,11 +35,15 @@ def main(argv=None) -> int:
         return 2
     collisions, _, stage, test = min(candidates, key=lambda c: c[:2])
     target = SHIPPED_POLICIES["safe-sacd"]
-    atomic_write_bytes(target, (stage / "model.pt").read_bytes())
     summary = {k: test[k] for k in ("episodes", "collisions", "collision_ci95", "avg_speed", "success_rate")}
     atomic_write_json(target.with_suffix(".json"), {
         "source": str(stage / "model.pt"), "rule": "fewest hard-mode test collisions, then highest test speed",
         "candidates": [str(c[2]) for c in candidates], "hard_test": summary, "provenance": provenance()})
+    # The shipped policy is plain weights: export_policy converts the checkpoint, checks that numpy
+    # and torch choose the same actions, and adds the weights' sha256 to the .json written above.
+    code = export_policy.main(["--checkpoint", str(stage / "model.pt"), "--out", str(target)])
+    if code:
+        return code
     print(f"shipped {stage / 'model.pt'} as {target}: hard test {collisions} collisions, {test['avg_speed']:.2f} m/s")
     return 0
 

@@ -299,12 +299,16 @@ def test_other_horizons_certify(horizon):
 
 def test_sb3_trains_through_the_wrapper_unchanged():
     sb3 = pytest.importorskip("stable_baselines3")
-    env = ShieldWrapper(shieldopt.make_env("easy", seed=0), Shield("heuristic"))
+    decisions = []
+    env = ShieldWrapper(shieldopt.make_env("easy", seed=0), Shield("heuristic"),
+                        on_decision=lambda _env, decision: decisions.append(decision))
     model = sb3.PPO("MlpPolicy", env, n_steps=32, batch_size=16, n_epochs=1, seed=0, device="cpu")
     model.learn(total_timesteps=64)
+    assert model.num_timesteps == 64 and len(decisions) >= 64  # every env step SB3 took went through the shield
     action, _ = model.predict(env.reset()[0], deterministic=True)
     _, _, _, _, info = env.step(action)
-    assert "shield" in info
+    assert info["shield"]["proposed"] == int(action)
+    assert info["shield"]["executed"] == decisions[-1].action and info["action"] == decisions[-1].action
 
 
 @pytest.mark.parametrize("envelope", [True, False])
