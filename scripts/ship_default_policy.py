@@ -4,7 +4,7 @@
 
 Candidates are the final curriculum stage (hard) of every seed of the prefix.
 The best has the fewest test collisions, then the highest test speed. Writes
-shieldopt/data/safe_sacd.pt (the model) and safe_sacd.json (where it came from).
+shieldopt/data/safe_sacd.npz (the weights, through export_policy.py) and safe_sacd.json (where they came from).
 """
 
 from __future__ import annotations
