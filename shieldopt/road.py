@@ -191,8 +191,9 @@ def build_road(segment_lengths, speed_limit: float, np_random, connected_leaders
                record_history: bool = False, fast: bool = False) -> MergeRoad:
     """The scenario's road, with the obstacle that closes the merge lane (`fast`: the fast simulation path)."""
     network, successors = build_network(segment_lengths, speed_limit, fast)
-    road = (FastMergeRoad if fast else MergeRoad)(network, successors, connected_leaders=connected_leaders,
-                     np_random=np_random, record_history=record_history)
+    road_class = FastMergeRoad if fast else MergeRoad
+    road = road_class(network, successors, connected_leaders=connected_leaders, np_random=np_random,
+                      record_history=record_history)
     merge_lane = network.get_lane(scenario.MERGE_LANE)
     road.objects.append(Obstacle(road, merge_lane.position(merge_lane.length, 0)))
     return road

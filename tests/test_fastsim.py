@@ -134,9 +134,9 @@ def test_fast_lanes_give_stock_geometry():
 
 def test_pair_filter_never_skips_what_highway_env_would_flag():
     """`_apart` may skip a pair only where highway-env's polygon test finds no intersection, present or coming."""
-    road = shieldopt.make_env("easy", seed=0).unwrapped
-    road.reset()
-    a, b = road.road.vehicles[0], road.road.vehicles[1]
+    base = shieldopt.make_env("easy", seed=0).unwrapped
+    base.reset()
+    a, b = base.road.vehicles[0], base.road.vehicles[1]
     rng = np.random.default_rng(2)
     dt, skipped, flagged = 1 / 15, 0, 0
     for _ in range(4000):
