@@ -1,6 +1,7 @@
 """Why certificates are refuted: classify every refuted optimisation-shield certificate by cause.
 
     python scripts/refutation_causes.py [--episodes 30] [--seed 1] [--policy random] [--modes easy,medium,hard]
+                                        [--drivers nominal|family]
                                         [--out FILE.json]
 
 Runs the policy under the optimisation shield (T_n = 7) in every mode and
@@ -77,6 +78,8 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--policy", default="random", help="safe-sacd | idle | random | faster | PATH")
     p.add_argument("--modes", default="easy,medium,hard")
+    p.add_argument("--drivers", default="nominal", choices=("nominal", "family"),
+                   help="the HDVs' parameters: highway-env's defaults, or drawn from the declared family")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
     policy = load_policy(args.policy)
@@ -91,7 +94,7 @@ def main(argv=None) -> int:
             if cert["certified"] and recheck(env, cert, shield.settings.lateral_margin).violated:
                 found.append({"seed": episode_seed[0], "step": cert["step"], **classify(env, shield, cert)})
 
-        env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=on_decision)
+        env = ShieldWrapper(shieldopt.make_env(mode, drivers=args.drivers), shield, on_decision=on_decision)
         for seed in episode_seeds(args.seed, mode, args.episodes):  # the seeds `shieldopt verify` uses
             rng = np.random.default_rng(seed)
             episode_seed[0] = seed
@@ -106,7 +109,7 @@ def main(argv=None) -> int:
             counts[r["cause"]] += 1
         rows += found
         print(f"{mode}: {len(found)} refuted; causes so far {dict(counts)}", flush=True)
-    result = {"episodes_per_mode": args.episodes, "policy": args.policy, "decisions": decisions,
+    result = {"episodes_per_mode": args.episodes, "policy": args.policy, "drivers": args.drivers, "decisions": decisions,
               "refuted": len(rows), "causes": dict(counts), "rows": rows, "provenance": provenance()}
     if args.out:
         atomic_write_json(args.out, result)
