@@ -1,10 +1,12 @@
 """Margin certificates (SPEC §3): what each shield decision claims, as JSON-ready data.
 
-A certified decision claims: under the nominal IDM/MOBIL model, executing the
-chosen action (then IDLE, every target held) with the certified acceleration
-correction keeps every gap to the modelled neighbours and the obstacle at or
-above `margin` over the horizon, and its terminal condition keeps the plan's
-continuation in reach (`shieldopt.plan`). `shieldopt.recheck` tests the claim
+A certified decision claims: for every human driver the shield's `drivers`
+setting declares (`drivers`: "family", every IDM/MOBIL parameter vector in the
+box of SPEC §6.3, `Shield.describe()["driver_bounds"]`; "nominal", highway-env's
+default driver), executing the chosen action (then IDLE, every target held)
+with the certified acceleration correction keeps every gap to the modelled
+neighbours and the obstacle at or above `margin` over the horizon, and its
+terminal condition keeps the plan's continuation in reach (`shieldopt.plan`). `shieldopt.recheck` tests the claim
 over the horizon against highway-env's own simulation.
 
 `outcome` says how the decision was reached:
@@ -75,6 +77,7 @@ class Certificate:
     plan: dict | None = None  # the plan executed (shieldopt.plan.Plan.to_dict); None in a fallback without one
     backup: CandidateResult | None = None  # the remembered plan re-verified, when no candidate was certified
     dead_end: dict | None = None  # {"cause", "detail", "object", "vehicle_error"} of a dead end
+    drivers: str = "nominal"  # whom the claim holds for (ShieldSettings.drivers; the box: Shield.describe())
 
     def to_dict(self) -> dict:
         d = asdict(self)

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from shieldopt.scenario import DRIVER_KINDS, MODES
+from shieldopt.scenario import BOUND_KINDS, DRIVER_KINDS, MODES
 
 
 class _Parser(argparse.ArgumentParser):
@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--drivers", choices=list(DRIVER_KINDS), default="nominal",
                         help="the HDVs' parameters: highway-env's (nominal) or drawn per vehicle from the "
                              "family of SPEC §6.3 (default: nominal)")
+    verify.add_argument("--bounds", choices=list(BOUND_KINDS), default="family",
+                        help="whom the shield's certificates hold for: every driver in the family's box, "
+                             "or highway-env's nominal driver (default: family)")
     verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|idle|random|faster|PATH",
                         help="the shipped trained Safe SACD agent, a scripted policy, a weights file (.npz) "
                              "or a training checkpoint (model.pt, needs the agents extra) (default: safe-sacd)")
@@ -110,7 +113,7 @@ def _verify(args) -> int:
     modes = tuple(sorted(MODES, key=["easy", "medium", "hard"].index)) if args.mode == "all" else (args.mode,)
     cfg = VerifyConfig(modes=modes, episodes=args.episodes, seed=args.seed, shield=args.shield,
                        horizon=args.horizon, policy=args.policy, out=out, recheck=not args.no_recheck,
-                       tolerance=args.tolerance, drivers=args.drivers)
+                       tolerance=args.tolerance, drivers=args.drivers, bounds=args.bounds)
     summary = run(cfg)
     if args.json:
         print(json.dumps(summary, indent=2))

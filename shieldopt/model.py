@@ -40,8 +40,9 @@ from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
-from shieldopt import scenario
+from shieldopt import physics, scenario
 from shieldopt.compiled import compile_functions
+from shieldopt.physics import NOT_ZERO, OWN_STANDSTILL, DriverBounds
 
 # highway-env's controller and IDM constants, read from the installed classes.
 KP_A = ControlledVehicle.KP_A
@@ -60,7 +61,6 @@ VEHICLE_WIDTH = Vehicle.WIDTH
 LANE_MARGIN = 1.0  # [m] `on_lane(margin=1)` in neighbour searches
 LATERAL_MARGIN = 0.5  # [m] default of the shield's lateral_margin: gaps count while the boxes are this near in y
 BIG = 1e9  # [m] a distance that stands for none
-NOT_ZERO = 1e-2  # highway_env.utils.not_zero's epsilon
 
 # Route ids: the upper through lane, the lower through lane, the ramp (straight, sine, merge lane).
 UPPER, LOWER, RAMP = 0, 1, 2
@@ -68,8 +68,10 @@ UPPER, LOWER, RAMP = 0, 1, 2
 # Parameters of each neighbour, in this order.
 # `first_route`: the route the car is on at the start, when a branch's first change is already
 # under way (a second change: origin_route is the lane the first one leads to); else origin_route.
+# `upper`: with driver bounds (ModelSpec.bounds), 1 where this roll-out takes the car's IDM at
+# its upper bound over the box, 0 at its lower bound (`driver_idm`); unused without bounds.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
-                    "present", "crashed", "origin_standstill", "first_route", "first_standstill")
+                    "present", "crashed", "origin_standstill", "first_route", "first_standstill", "upper")
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
@@ -153,6 +155,7 @@ class ModelSpec:
     steps_per_action: int  # simulation steps per policy step
     dt: float  # simulation step [s]
     lateral_margin: float = LATERAL_MARGIN  # the shield's: how near the obstacle's y-range its gap counts [m]
+    bounds: DriverBounds | None = None  # the drivers the roll-out bounds; None: highway-env's nominal one
 
     @property
     def n_steps(self) -> int:
@@ -206,7 +209,7 @@ def _search_window(g: Geometry, x, route):
 
 # ------------------------------------------------------------------ dynamics
 def _not_zero(v):
-    return ca.if_else(ca.fabs(v) > NOT_ZERO, v, ca.if_else(v >= 0, NOT_ZERO, -NOT_ZERO))
+    return physics.not_zero(physics.SYMBOLIC, v)
 
 
 def _clip(v, lo, hi):
@@ -322,16 +325,30 @@ def _obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, margin, dt):
 
 
 def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_WANTED):
-    """IDMVehicle.acceleration: free-road term minus the braking term for the leader, if any.
+    """IDMVehicle.acceleration of highway-env's nominal driver (`physics.idm`).
 
     `standstill` replaces DISTANCE_WANTED (MergeHDV's shorter distance on the lane it merges off).
     """
-    v = me[3]
-    free = IDM_COMFORT_ACC_MAX * (1 - (ca.fmax(v, 0) / ca.fabs(_not_zero(v0))) ** IDM_DELTA)
-    ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
-    d_star = standstill + v * IDM_TIME_WANTED + v * (v - leader_v_along) / (2 * math.sqrt(ab))
-    braking = IDM_COMFORT_ACC_MAX * (d_star / _not_zero(leader_d)) ** 2
-    return free - ca.if_else(has_leader, braking, 0.0)
+    return physics.idm(physics.SYMBOLIC, me[3], v0, leader_d, leader_v_along, has_leader, standstill)
+
+
+def driver_idm(spec: "ModelSpec", g: Geometry, upper):
+    """The neighbours' IDM: (me, v0, d, v_front, has_leader, standstill) -> acceleration.
+
+    Without driver bounds, highway-env's nominal driver. With `spec.bounds`, the lower bound of IDM
+    over every driver in the box where `upper` is 0, the upper bound where it is 1 (then v0 is the
+    box's, and a standstill of OWN_STANDSTILL the box's range). With every vehicle on its lower
+    bound, the roll-out bounds every driver's position and speed from below (IDM's acceleration
+    rises with its leader's position and speed); with every one on its upper bound, from above.
+    """
+    if spec.bounds is None:
+        return _idm
+
+    def bounded(me, v0, leader_d, leader_v_along, has_leader, standstill=OWN_STANDSTILL):
+        lowest, highest = physics.idm_bounds(physics.SYMBOLIC, spec.bounds, g.speed_limit, me[3], leader_d,
+                                             leader_v_along, has_leader, standstill)
+        return ca.if_else(upper > 0.5, highest, lowest)
+    return bounded
 
 
 def _slot_candidate(slot, external_state, neighbours, trig, ramp_y, nb, obstacle, me_trig):
@@ -356,7 +373,7 @@ def _slot_candidate(slot, external_state, neighbours, trig, ramp_y, nb, obstacle
     return x, y, present, along, external, ramp
 
 
-def _external_step(slot, state, t, g: Geometry, dt: float):
+def _external_step(slot, state, t, g: Geometry, dt: float, idm=_idm):
     """An unmodelled leader drives IDM along its lane behind its own leader, held at constant speed.
 
     While it is still on the lane it changes off, MergeHDV.act takes the lower of IDM there
@@ -369,8 +386,8 @@ def _external_step(slot, state, t, g: Geometry, dt: float):
     me = (x, 0.0, 0.0, v)
     v0 = ca.fmin(q["external_target_speed"], g.speed_limit)
     lead_v, origin_v = q["external_leader_speed"], q["external_origin_leader_speed"]
-    acc = _idm(me, v0, q["external_leader_x"] + lead_v * t - x, lead_v, q["external_has_leader"] > 0.5)
-    acc_origin = _idm(me, v0, q["external_origin_leader_x"] + origin_v * t - x, origin_v,
+    acc = idm(me, v0, q["external_leader_x"] + lead_v * t - x, lead_v, q["external_has_leader"] > 0.5)
+    acc_origin = idm(me, v0, q["external_origin_leader_x"] + origin_v * t - x, origin_v,
                       q["external_origin_has_leader"] > 0.5, standstill=q["external_origin_standstill"])
     on_origin = t < q["external_origin_until"]
     acc = _clip(ca.if_else(on_origin, ca.fmin(acc, acc_origin), acc), -IDM_ACC_MAX, IDM_ACC_MAX)
@@ -431,8 +448,9 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     ramp_y = [_ramp_centre_y(g, st[0]) for st in states]  # the ramp's centre y at each vehicle's x
     x, y, psi, v = _bicycle(ego, trig[0], _steering_tan(g, *ego, ego_route), acc_e, dt)
     new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
+    idms = [driver_idm(spec, g, q["upper"]) for q in nb]  # each neighbour's IDM, on its bound's side
     for i in range(n):
-        me, q = states[1 + i], nb[i]
+        me, q, idm = states[1 + i], nb[i], idms[i]
         target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
         c_me, s_me = trig[1 + i]
         # IDM's `projected` relative speeds, v·cos(ψ − ψ_me), by the angle-difference identity.
@@ -447,8 +465,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         others.append((obs_x, obs_y, obs_present, ca.SX(0.0), ca.SX(0.0), obstacle[3]))
         v0 = ca.fmin(q["target_speed"], g.speed_limit)
         origin_leader = _leader(g, me, [ego_cand, slot_cands[0]] + others, q["origin_route"])
-        acc_keep = _idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
-        acc_target = _idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
+        acc_keep = idm(me, v0, *origin_leader)  # before its change starts: IDM on its own lane
+        acc_target = idm(me, v0, *_leader(g, me, [ego_cand, slot_cands[1]] + others, q["target_route"]))
         own = _lane_distances(g, me)
         # A second change's first one is under way from the start: until the car is nearer the lane
         # it heads for, it also brakes for the leader on the lane it is leaving (ego, neighbours, obstacle).
@@ -456,12 +474,12 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
             first_leader = _leader(g, me, [ego_cand] + others, q["first_route"])
             still_first = ca.logic_and(ca.fabs(q["first_route"] - q["origin_route"]) > 0.5,
                                        _pick(q["first_route"], *own) < _pick(q["origin_route"], *own))
-            acc_keep = ca.if_else(still_first, ca.fmin(acc_keep, _idm(me, v0, *first_leader,
+            acc_keep = ca.if_else(still_first, ca.fmin(acc_keep, idm(me, v0, *first_leader,
                                                                       standstill=q["first_standstill"])), acc_keep)
         # Until it is nearer the target lane than the origin lane, a lane-changing vehicle
         # also brakes for the origin lane's leader, at its own standstill distance there.
         nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
-        acc_origin = _idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
+        acc_origin = idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
         acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
         acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
         acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
@@ -470,7 +488,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         x, y, psi, v = _bicycle(me, trig[1 + i], ca.if_else(crashed, 0.0, tan_delta),
                                 ca.if_else(crashed, -me[3], acc), dt)
         new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
-    new_externals = [_external_step(slot, ext, m * dt, g, dt) for i in range(n)
+    new_externals = [_external_step(slot, ext, m * dt, g, dt, idms[i]) for i in range(n)
                      for slot, ext in zip(slots[i], externals[i])]
     ego = new_states[0]
     # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
@@ -664,11 +682,11 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
 
 def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:
     """(N, K): the NEIGHBOUR_PARAMS entry `name` of every neighbour, from p (n_p, K)."""
-    return p[_neighbour_rows_index(n, name)]
+    return p[neighbour_rows_index(n, name)]
 
 
 @lru_cache(maxsize=64)
-def _neighbour_rows_index(n: int, name: str) -> np.ndarray:
+def neighbour_rows_index(n: int, name: str) -> np.ndarray:
     index = neighbour_offset(n, np.arange(n)) + NEIGHBOUR_PARAMS.index(name)
     index.flags.writeable = False  # shared by every caller
     return index

@@ -17,12 +17,13 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
-                             mapped, neighbour_offset, param_size, second_change_columns,
+                             mapped, neighbour_offset, neighbour_rows_index, param_size, second_change_columns,
                              slot_size, split_rollouts)
+from shieldopt.physics import OWN_STANDSTILL, DriverBounds
 from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
                                 mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane,
                                 reachable_from)
-from shieldopt.traffic import MergeHDV
+from shieldopt.traffic import MERGE_STANDSTILL_DISTANCE, MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
@@ -51,6 +52,10 @@ class Snapshot:
     # (ego_leaves, late, unless) -> (params or None, slots of the neighbours it changes, the changes)
     branch_builder: object = None
     _branches: dict = field(default_factory=dict)  # (ego_leaves, late) -> what branch_builder gave
+    # With driver bounds: where the neighbours' `upper` flags sit in params. Every roll-out is
+    # then made twice, each neighbour's IDM at its lower bound over the box (params as they
+    # are) and at its upper bound (`upper_world`); None without bounds.
+    upper_rows: np.ndarray | None = None
 
     def branch(self, ego_leaves: bool, late: bool = False) -> tuple[np.ndarray | None, list[int]]:
         """The model's inputs with every possible cut-in made and every lane change still to be
@@ -71,9 +76,22 @@ class Snapshot:
         return self._branches[key][:2]
 
     def branches(self, action: int) -> list[np.ndarray]:
-        """The parameters of every branch an action's roll-out is checked on, besides the main one."""
+        """The parameters of every branch an action's roll-out is checked on, besides the main one:
+        the cut-in branches, and with driver bounds each world's upper copy (`upper_world`)."""
         leaves = self.leaves_route(action)
-        return [b for b in (self.branch(leaves)[0], self.branch(leaves, late=True)[0]) if b is not None]
+        lower = [b for b in (self.branch(leaves)[0], self.branch(leaves, late=True)[0]) if b is not None]
+        if self.upper_rows is None:
+            return lower
+        key = ("upper", leaves)
+        if key not in self._branches:
+            self._branches[key] = [self.upper_world(p) for p in [self.params] + lower]
+        return lower + self._branches[key]
+
+    def upper_world(self, p: np.ndarray) -> np.ndarray:
+        """p with every neighbour's IDM at its upper bound over the driver box."""
+        q = p.copy()
+        q[self.upper_rows] = 1.0
+        return q
 
     @property
     def cut_in_params(self) -> np.ndarray | None:
@@ -177,9 +195,11 @@ class Predictor:
     """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
 
     def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0,
-                 bound_unmodelled: bool = True, lateral_margin: float = LATERAL_MARGIN) -> None:
+                 bound_unmodelled: bool = True, lateral_margin: float = LATERAL_MARGIN,
+                 bounds: DriverBounds | None = None) -> None:
         """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins;
-        `lateral_margin` [m]: the shield's (ModelSpec)."""
+        `lateral_margin` [m]: the shield's (ModelSpec); `bounds`: the human drivers the predictions
+        hold for, None for highway-env's nominal ones (whose own parameters are then read)."""
         if horizon < 1 or n_neighbours < 0:
             raise ValueError(f"horizon must be >= 1 and n_neighbours >= 0, got {horizon}, {n_neighbours}")
         self.horizon = horizon
@@ -187,6 +207,7 @@ class Predictor:
         self.ego_braking = ego_braking
         self.lateral_margin = lateral_margin
         self.bound_unmodelled = bound_unmodelled  # whether snapshots bound the unmodelled vehicles
+        self.bounds = bounds
         self._env_key = None
 
     def bind(self, env) -> None:
@@ -198,7 +219,7 @@ class Predictor:
             self.geometry = Geometry.from_network(base.road.network)
             steps = c["simulation_frequency"] // c["policy_frequency"]
             self.spec = ModelSpec(self.horizon, self.n_neighbours, steps, 1.0 / c["simulation_frequency"],
-                                  self.lateral_margin)
+                                  self.lateral_margin, self.bounds)
             self.fns = functions(self.spec, self.geometry)
             self._step_times = np.arange(1, self.spec.n_steps + 1) * self.spec.dt
             self._env_key = key
@@ -208,7 +229,7 @@ class Predictor:
         base = env.unwrapped
         road, ego, network = base.road, base.vehicle, base.road.network
         n, g, spec = self.n_neighbours, self.geometry, self.spec
-        arrays = RoadArrays.of(road, g)
+        arrays = RoadArrays.of(road, g, self.bounds)
         if not arrays.finite():
             raise StateError("the environment state holds NaN or inf")
         lane_of = [scenario.lane_number(v.lane_index) for v in road.vehicles]  # vehicles come first in arrays
@@ -243,7 +264,7 @@ class Predictor:
             # same lane is just ahead; a change that one is predicted to start only later does not count.
             first_check = predicted[id(v)][1] + 1
             heading_there = {k: lane for k, (lane, step) in predicted.items() if step <= first_check}
-            if lane_change_conflict(v, targets[id(v)], arrays.objects, heading_there, within=1.0):
+            if lane_change_conflict(v, targets[id(v)], arrays.objects, heading_there, within=1.0, arrays=arrays):
                 aborted[id(v)] = predicted[id(v)]
                 predicted[id(v)] = (v.lane_index, 0)
         # Neighbours on their way to another route: by a later MOBIL firing they follow no one there.
@@ -299,7 +320,7 @@ class Predictor:
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route,
                         self.unmodelled_envelope(base, neighbours, lanes, lane_of) if self.bound_unmodelled else None,
-                        build_branch)
+                        build_branch, upper_rows=None if self.bounds is None else neighbour_rows_index(n, "upper"))
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
                        aborted, leaving, ego_leaves, late=False):
@@ -314,12 +335,14 @@ class Predictor:
             ego_leaves=ego_leaves, leaving=leaving))
         cut_in = (passable[-1] if late else passable[0]) if passable else None
         if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
-                and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0)):
+                and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0, arrays=arrays)):
             cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
         for other in (alternatives, aborted):
             if id(v) in other and (cut_in is None or other[id(v)][1] < cut_in[1]):
                 cut_in = other[id(v)]  # the earlier change is the one to fear
-        if (cut_in is None and 0 < switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
+        # (a decision at step 0 is certain only for a known driver: with driver bounds it may go either way)
+        undecided = 0 < switch or (self.bounds is not None and switch == 0)
+        if (cut_in is None and undecided and switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
                 and Geometry.route_of(v.lane_index) in ego_routes):
             cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
         if cut_in is not None:
@@ -363,7 +386,8 @@ class Predictor:
         The model predicts N neighbours; a certificate must not claim a gap that
         an unmodelled vehicle could close. Each one is bounded by its hardest
         braking (ACC_MAX, or its speed per second once crashed, as highway-env
-        stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX).
+        stops a crashed vehicle) and its IDM maximum acceleration (COMFORT_ACC_MAX; with driver
+        bounds, the box's highest).
         `lane_of`: each road vehicle's `scenario.lane_number`, in road order.
         """
         ego, modelled = base.vehicle, {id(v) for v in neighbours if v is not None}
@@ -376,7 +400,8 @@ class Predictor:
         rows = []
         for v in others:
             speed = float(v.speed)
-            rows.append((float(v.position[0]), max(speed, 0.0), getattr(v, "COMFORT_ACC_MAX", 3.0),
+            a_up = getattr(v, "COMFORT_ACC_MAX", 3.0) if self.bounds is None else self.bounds.comfort_acc_max[1]
+            rows.append((float(v.position[0]), max(speed, 0.0), a_up,
                          max(getattr(v, "ACC_MAX", 6.0), speed if v.crashed else 0.0),
                          math.hypot(v.LENGTH, v.WIDTH) / 2))  # the widest x-extent at any heading
         x0, v0, a_up, a_down, half = np.array(rows).T
@@ -398,8 +423,10 @@ class Predictor:
         changing_off = scenario.MERGE_LANE if origin == RAMP and target != RAMP else origin_lane
         first = Geometry.route_of(v.lane_index)  # differs from origin in a second change only
         leaving_first = scenario.MERGE_LANE if first == RAMP else v.lane_index
-        block[:n_nb] = (v.target_speed, origin, target, switch, v.LENGTH, 1.0, float(v.crashed),
-                        _standstill_off(v, changing_off), first, _standstill_off(v, leaving_first))
+        # With driver bounds the model takes the box's desired speeds: no HDV's own is written.
+        block[:n_nb] = (v.target_speed if self.bounds is None else 0.0, origin, target, switch, v.LENGTH, 1.0,
+                        float(v.crashed), self._standstill_off(v, changing_off), first,
+                        self._standstill_off(v, leaving_first), 0.0)
         for r, route in enumerate((origin, target)):
             front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]
@@ -420,7 +447,7 @@ class Predictor:
         v = arrays.objects[k]
         origin = Geometry.route_of(v.lane_index)
         if not changing_lanes(v) or origin == route:
-            return (0.0, 0.0, 0.0, 0.0, IDM_DISTANCE_WANTED, 1.0)
+            return (0.0, 0.0, 0.0, 0.0, IDM_DISTANCE_WANTED if self.bounds is None else OWN_STANDSTILL, 1.0)
         g, x, y = self.geometry, arrays.x[k], arrays.y[k]
         slip = math.atan(0.5 * math.tan(float(getattr(v, "action", {}).get("steering", 0.0))))
         course = arrays.heading[k] + slip  # the bicycle model's direction of travel
@@ -431,7 +458,18 @@ class Predictor:
         horizon_s = self.spec.n_steps * self.spec.dt
         until = min(to_go / v_lat, horizon_s) if v_lat > 1e-6 else horizon_s
         ahead, _ = arrays.neighbours(k, origin)
-        return (max(until, 0.0), *_leader_entries(arrays, ahead), _standstill_off(v, v.lane_index), math.cos(course))
+        return (max(until, 0.0), *_leader_entries(arrays, ahead), self._standstill_off(v, v.lane_index),
+                math.cos(course))
+
+    def _standstill_off(self, v, lane_index) -> float:
+        """IDM's standstill distance for v while it changes lanes off `lane_index` (MergeHDV's is shorter
+        off the merge lane). With driver bounds, OWN_STANDSTILL (the box's range) unless it is that
+        fixed rule of the scenario's, not a driver's parameter."""
+        if self.bounds is None:
+            return _standstill_off(v, lane_index)
+        if (is_kind(v, MergeHDV) and v.retry_stopped_merge and tuple(lane_index) == scenario.MERGE_LANE):
+            return MERGE_STANDSTILL_DISTANCE
+        return OWN_STANDSTILL
 
     def select_neighbours(self, base, lanes: set[int], arrays: RoadArrays, lane_of: list[int], ego_k: int) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance.

@@ -15,6 +15,8 @@ MODES: dict[str, tuple[int, int]] = {
     "hard": (13, 15),
 }
 DRIVER_KINDS = ("nominal", "family")  # HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3)
+# Whom a shield's certificates hold for (ShieldSettings.drivers): every driver of the family's box, or the nominal one.
+BOUND_KINDS = ("family", "nominal")
 
 # Road segments along x: before, converging, merge, after [m]. 480 m in all.
 SEGMENT_LENGTHS = (150.0, 80.0, 80.0, 170.0)

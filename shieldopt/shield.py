@@ -38,11 +38,16 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
 from shieldopt.model import LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
+from shieldopt.physics import DriverBounds
 from shieldopt.plan import Plan, stopping_distance
 from shieldopt.predictor import IDLE, Predictor, StateError
 from shieldopt.qp import CompactMarginQP
+from shieldopt.traffic import DRIVER_FAMILY
 
 KINDS = ("heuristic", "optimisation")
+# The shield's `drivers` setting: the box of driver parameters its predictions bound (None: read each HDV's own).
+DRIVER_BOUNDS = {"family": DriverBounds.of(DRIVER_FAMILY), "nominal": None}
+assert tuple(DRIVER_BOUNDS) == scenario.BOUND_KINDS
 ACTIONS = tuple(scenario.ACTIONS)
 # [m] A dead end's vehicle whose position differs from every branch of the plan's prediction by
 # more than this was mispredicted (the model follows highway-env's to about 1e-9 m otherwise).
@@ -70,6 +75,10 @@ class ShieldSettings:
     # slowest decisions (results/benchmarks/qp.json has the iteration counts).
     osqp_max_iter: int = 400
     osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
+    # The human drivers a certificate holds for (SPEC §6.3): "family", every driver whose IDM/MOBIL
+    # parameters lie in traffic.DRIVER_FAMILY's box, no HDV's own parameters read; or "nominal",
+    # highway-env's default driver, each HDV's own parameters read.
+    drivers: str = "family"
 
     def __post_init__(self) -> None:
         checks = {
@@ -80,6 +89,7 @@ class ShieldSettings:
             "follower_braking": self.follower_braking > 0,
             "sqp_iterations": self.sqp_iterations >= 1, "backoff": self.backoff >= 0, "tie_tolerance": self.tie_tolerance >= 0,
             "osqp_max_iter": self.osqp_max_iter >= 1, "osqp_eps": self.osqp_eps > 0,
+            "drivers": self.drivers in DRIVER_BOUNDS,
         }
         for name, ok in checks.items():
             value = getattr(self, name)
@@ -103,6 +113,10 @@ class ShieldSettings:
         if unknown:
             raise ValueError(f"unknown shield setting(s) {unknown}; known: {sorted(known)}")
         for name, value in settings.items():
+            if known[name] == "str":
+                if not isinstance(value, str):
+                    raise ValueError(f"bad value for shield setting {name!r}: {value!r}")
+                continue
             expected = int if known[name] == "int" else float
             if isinstance(value, bool) or not isinstance(value, (int, float)) or (
                     expected is int and not float(value).is_integer()):
@@ -151,7 +165,8 @@ class Shield:
         # The paper's heuristic shield looks at the modelled vehicles alone.
         self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min,
                                    bound_unmodelled=kind == "optimisation",
-                                   lateral_margin=self.settings.lateral_margin)
+                                   lateral_margin=self.settings.lateral_margin,
+                                   bounds=DRIVER_BOUNDS[self.settings.drivers])
         self._qps: dict[int, CompactMarginQP] | None = None
         self.steps = 0
         self._plan: Plan | None = None  # the last certified plan (optimisation shield)
@@ -507,7 +522,7 @@ class Shield:
             correction=list(chosen.correction) if runs else [0.0] * s.horizon, braking=braking,
             candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
             outcome=outcome or ("certified" if certified else "uncertified"),
-            plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end)
+            plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end, drivers=s.drivers)
         return Decision(chosen.action, correction, braking, cert)
 
     # ------------------------------------------------------------ the backup
@@ -620,11 +635,13 @@ class Shield:
                            proposed=proposed, executed=action, intervened=braking is not None or action != proposed,
                            certified=False, margin=None, correction=[0.0] * s.horizon, braking=braking,
                            candidates=[], solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
-                           outcome="dead_end" if remembered else "uncertified", dead_end=dead_end)
+                           outcome="dead_end" if remembered else "uncertified", dead_end=dead_end,
+                           drivers=s.drivers)
         return Decision(action, 0.0, braking, cert)
 
     def describe(self) -> dict:
-        return {"kind": self.kind, **asdict(self.settings)}
+        bounds = DRIVER_BOUNDS[self.settings.drivers]
+        return {"kind": self.kind, **asdict(self.settings), "driver_bounds": None if bounds is None else bounds.to_dict()}
 
 
 def _half_extent_y(psi: float) -> float:

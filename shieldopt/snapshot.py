@@ -22,10 +22,8 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import ControlledVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from shieldopt import scenario
-from shieldopt.model import (IDM_COMFORT_ACC_MAX, IDM_COMFORT_ACC_MIN, IDM_DELTA, IDM_DISTANCE_WANTED,
-                                 IDM_TIME_WANTED, LOWER, NOT_ZERO, RAMP, UPPER, VEHICLE_LENGTH,
-                                 Geometry)
+from shieldopt import physics, scenario
+from shieldopt.model import LOWER, RAMP, UPPER, VEHICLE_LENGTH, Geometry
 
 
 def centre_y(g: Geometry, x: float, route: int) -> float:
@@ -107,12 +105,6 @@ def reachable_from(lane, x: float, y: float) -> bool:
     return bool(abs(lateral) <= 2 * lane.width and 0 <= longitudinal < lane.length + lane.VEHICLE_LENGTH)
 
 
-def _not_zero(v: float) -> float:
-    if abs(v) > NOT_ZERO:
-        return v
-    return NOT_ZERO if v >= 0 else -NOT_ZERO
-
-
 @dataclass
 class RoadArrays:
     """State of every vehicle and object on the road, as arrays indexed like `objects`."""
@@ -125,18 +117,26 @@ class RoadArrays:
     target_speed: np.ndarray
     is_vehicle: np.ndarray
     geometry: Geometry
+    # The human drivers the predictions hold for: None, each HDV's own parameters (highway-env's
+    # nominal drivers); a box, then no HDV's own parameter is read (`driver`, `lane_change_delay`,
+    # `braking_limit`, the MOBIL criterion's followers at their most lenient).
+    bounds: physics.DriverBounds | None = None
 
     @classmethod
-    def of(cls, road, geometry: Geometry) -> "RoadArrays":
+    def of(cls, road, geometry: Geometry, bounds: physics.DriverBounds | None = None) -> "RoadArrays":
         objects = list(road.vehicles) + list(road.objects)
         pos = np.array([o.position for o in objects], dtype=float).reshape(-1, 2)
         is_vehicle = np.array([is_kind(o, Vehicle) for o in objects])
+        if bounds is None:
+            desired = [getattr(o, "target_speed", 0.0) for o in objects]
+        else:  # every human (IDM) driver at the representative desired speed; the ego's is known
+            desired = [physics.representative_speed(bounds) if is_kind(o, IDMVehicle) else getattr(o, "target_speed", 0.0)
+                       for o in objects]
         return cls(
             objects=objects, x=pos[:, 0].copy(), y=pos[:, 1].copy(),
             heading=np.array([o.heading for o in objects], dtype=float),
             speed=np.array([o.speed if v else 0.0 for o, v in zip(objects, is_vehicle)], dtype=float),
-            target_speed=np.array([getattr(o, "target_speed", 0.0) for o in objects], dtype=float),
-            is_vehicle=is_vehicle, geometry=geometry)
+            target_speed=np.array(desired, dtype=float), is_vehicle=is_vehicle, geometry=geometry, bounds=bounds)
 
     def finite(self) -> bool:
         """Whether every position, heading and speed is finite."""
@@ -161,6 +161,49 @@ class RoadArrays:
         # with the target speed they were computed for; MOBIL firings with the vehicle.
         self._cache: dict = {}
 
+    def driver(self, vehicle):
+        """Whose MOBIL parameters (POLITENESS, LANE_CHANGE_MIN_ACC_GAIN, LANE_CHANGE_MAX_BRAKING_IMPOSED)
+        the main prediction takes for `vehicle`: its own, or with driver bounds highway-env's defaults
+        (the box holds them); the branches cover the decisions other drivers would take."""
+        return vehicle if self.bounds is None else IDMVehicle
+
+    def lane_change_delay(self, vehicle) -> float:
+        """The time between a vehicle's MOBIL evaluations: its own, or the box's shortest (the earliest
+        and most frequent firings any driver of the box has)."""
+        return vehicle.LANE_CHANGE_DELAY if self.bounds is None else self.bounds.lane_change_delay[0]
+
+    def braking_limit(self, vehicle) -> float:
+        """The most braking a lane change may impose on the new follower, for MOBIL's safety criterion
+        to pass: the vehicle's own, or the box's largest."""
+        if self.bounds is None:
+            return vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED
+        return self.bounds.lane_change_max_braking_imposed[1]
+
+    def desired_gap(self, vehicle, front) -> float:
+        """`vehicle.desired_gap(vehicle, front)`, or with driver bounds the largest over the box."""
+        if self.bounds is None:
+            return vehicle.desired_gap(vehicle, front)
+        dv = float(np.dot(vehicle.velocity - front.velocity, vehicle.direction))
+        return physics.largest_desired_gap(self.bounds, max(float(vehicle.speed), 0.0), dv)
+
+    def follower_idm(self, v: float, target_speed: float, d: float, v_front: float, known_speed: bool) -> float:
+        """A follower's IDM acceleration as MOBIL's safety criterion computes it (with the deciding
+        driver's parameters): nominal, or with driver bounds the highest over the box, so that
+        the criterion passes wherever it could for some driver. `known_speed`: the follower's desired
+        speed is `target_speed` (the ego's), not the box's."""
+        if self.bounds is None:
+            return self.idm_of(v, target_speed, d, v_front)
+        return physics.idm_bounds(physics.NUMERIC, self.bounds, self.geometry.speed_limit, v, d, v_front, True,
+                                  desired=(target_speed, target_speed) if known_speed else None)[1]
+
+    def idm_behind(self, rear: int | None, i: int) -> float:
+        """`follower_idm` of object `rear` behind object i, as they are (0 for none or a static object)."""
+        if rear is None or not self._is_vehicle[rear]:
+            return 0.0
+        v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
+        return self.follower_idm(self._speed[rear], self._target_speed[rear], self._x[i] - self._x[rear], v_front,
+                                 known_speed=not is_kind(self.objects[rear], IDMVehicle))
+
     def set_target_speed(self, i: int, value: float) -> None:
         """Change object i's target speed (what-if evaluations of MOBIL)."""
         self.target_speed[i] = value
@@ -178,7 +221,7 @@ class RoadArrays:
         key = ("firings", id(vehicle), dt)
         kept = self._cache.get(key)
         if kept is None or kept[0] < n_steps:
-            kept = self._cache[key] = (n_steps, mobil_firings(vehicle, dt, n_steps))
+            kept = self._cache[key] = (n_steps, mobil_firings(vehicle, dt, n_steps, self.lane_change_delay(vehicle)))
         span, fired = kept
         return fired if span == n_steps else [m for m in fired if m < n_steps]
 
@@ -254,7 +297,8 @@ class RoadArrays:
         if rear is None or not self._is_vehicle[rear]:
             return rear, 0.0
         v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
-        return rear, self.idm_of(self._speed[rear], self._target_speed[rear], x_i - x_rear, v_front)
+        return rear, self.follower_idm(self._speed[rear], self._target_speed[rear], x_i - x_rear, v_front,
+                                       known_speed=not is_kind(self.objects[rear], IDMVehicle))
 
     def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float, float]:
         """The follower's index, and i's and its x at t."""
@@ -291,15 +335,11 @@ class RoadArrays:
     def idm_of(self, v: float, target_speed: float, d: float | None = None, v_front: float = 0.0) -> float:
         """IDM acceleration at speed v behind a leader d metres ahead (centre to centre) at v_front."""
         v0 = min(max(target_speed, 0.0), self.geometry.speed_limit)
-        acc = IDM_COMFORT_ACC_MAX * (1 - (max(v, 0.0) / abs(_not_zero(v0))) ** IDM_DELTA)
-        if d is not None:
-            ab = -IDM_COMFORT_ACC_MAX * IDM_COMFORT_ACC_MIN
-            d_star = IDM_DISTANCE_WANTED + v * IDM_TIME_WANTED + v * (v - v_front) / (2 * math.sqrt(ab))
-            acc -= IDM_COMFORT_ACC_MAX * (d_star / _not_zero(d)) ** 2
-        return acc
+        return physics.idm(physics.NUMERIC, v, v0, 0.0 if d is None else d, v_front, d is not None)
 
     def mobil(self, i: int, own_route: int, new_route: int, vehicle: IDMVehicle) -> bool:
-        """IDMVehicle.mobil for object i (no route plan), on these arrays."""
+        """IDMVehicle.mobil for object i (no route plan), on these arrays, with `driver(vehicle)`'s parameters."""
+        vehicle = self.driver(vehicle)
         new_front, new_rear = self.neighbours(i, new_route)
         new_rear_a = self.idm(new_rear, new_front)
         new_rear_pred_a = self.idm(new_rear, i)
@@ -312,7 +352,7 @@ class RoadArrays:
         return gain >= vehicle.LANE_CHANGE_MIN_ACC_GAIN
 
 
-def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
+def mobil_firings(vehicle, dt: float, n_steps: int, delay: float | None = None) -> list[int]:
     """Simulation steps of the horizon at which `change_lane_policy` evaluates MOBIL.
 
     Replays the vehicle's timer as highway-env advances it: checked at act(),
@@ -320,11 +360,13 @@ def mobil_firings(vehicle, dt: float, n_steps: int) -> list[int]:
     While `follow_road` has moved the target to the next segment of the vehicle's
     route and the vehicle is not on it yet, `change_lane_policy` returns before
     its timer check: no firing then (at constant speed), and the timer runs on.
+    `delay`: the time between evaluations, default the vehicle's LANE_CHANGE_DELAY.
     """
+    delay = vehicle.LANE_CHANGE_DELAY if delay is None else delay
     blocked = segment_switch_steps(vehicle, dt)
     timer, firings = vehicle.timer, []
     for m in range(n_steps):
-        if m not in blocked and timer > vehicle.LANE_CHANGE_DELAY:
+        if m not in blocked and timer > delay:
             firings.append(m)
             timer = 0.0
         timer += dt
@@ -369,12 +411,13 @@ def steps_to_next_segment(vehicle, dt: float) -> int:
     return int(math.ceil(-s / max(vehicle.speed * dt, 1e-6)))
 
 
-def lane_change_conflict(vehicle, target, objects, targets: dict, within: float) -> bool:
+def lane_change_conflict(vehicle, target, objects, targets: dict, within: float, arrays=None) -> bool:
     """Whether another vehicle changing into `target` is ahead within `within` × IDM's desired gap.
 
     With within = 1 this is `IDMVehicle.change_lane_policy`'s rule for aborting a
     lane change under way; `targets` maps id(vehicle) to its predicted target lane
-    (vehicles not in it keep their current one).
+    (vehicles not in it keep their current one). With `arrays`, its `desired_gap` (the box's
+    largest under driver bounds).
     """
     if vehicle.lane_index[:2] != tuple(target)[:2] or tuple(target) == tuple(vehicle.lane_index):
         return False
@@ -383,7 +426,8 @@ def lane_change_conflict(vehicle, target, objects, targets: dict, within: float)
             continue
         if tuple(targets.get(id(v), v.target_lane_index)) == tuple(target):
             d = vehicle.lane_distance_to(v)
-            if 0 < d < within * vehicle.desired_gap(vehicle, v):
+            gap = vehicle.desired_gap(vehicle, v) if arrays is None else arrays.desired_gap(vehicle, v)
+            if 0 < d < within * gap:
                 return True
     return False
 
@@ -487,8 +531,9 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
     if (not is_kind(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
             or predicted_lane != vehicle.lane_index):
         return []
-    # A decision at step 0 is taken on the very state the model starts from: no doubt about it.
-    firings = [m for m in arrays.firings(vehicle, dt, n_steps) if m > 0]
+    # A decision at step 0 is taken on the very state the model starts from: no doubt about it,
+    # for a known driver; with driver bounds, its outcome is as open as a later one's.
+    firings = [m for m in arrays.firings(vehicle, dt, n_steps) if m > 0 or arrays.bounds is not None]
     if not firings or abs(vehicle.speed) < 1:
         return []
     # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
@@ -577,8 +622,8 @@ def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: i
         v_e = arrays.speed[ego_i]
         t_brake = min(t, v_e / ego_braking)
         x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
-        braking = max(braking, arrays.idm_of(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
-                                             arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i]))
+        braking = max(braking, arrays.follower_idm(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                                   arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i], True))
     elif today:
-        braking = max(braking, arrays.idm(new_rear, i))
-    return braking >= -vehicle.LANE_CHANGE_MAX_BRAKING_IMPOSED
+        braking = max(braking, arrays.idm(new_rear, i) if arrays.bounds is None else arrays.idm_behind(new_rear, i))
+    return braking >= -arrays.braking_limit(vehicle)

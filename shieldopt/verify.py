@@ -23,7 +23,7 @@ from shieldopt.io import atomic_write_json, publish
 from shieldopt.policy import MLPPolicy
 from shieldopt.provenance import provenance
 from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
-from shieldopt.scenario import DRIVER_KINDS, MODES
+from shieldopt.scenario import BOUND_KINDS, DRIVER_KINDS, MODES
 from shieldopt.shield import Shield
 from shieldopt.stats import wilson_interval
 from shieldopt.wrapper import ShieldWrapper
@@ -50,6 +50,7 @@ class VerifyConfig:
     recheck: bool = True
     tolerance: float = DEFAULT_TOLERANCE  # [m]
     drivers: str = "nominal"  # the HDVs' parameters: highway-env's, or drawn from the family (SPEC §6.3)
+    bounds: str = "family"  # the shield's `drivers` setting: whom its certificates hold for
 
     def __post_init__(self) -> None:
         bad_modes = [m for m in self.modes if m not in MODES]
@@ -65,6 +66,8 @@ class VerifyConfig:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
         if self.drivers not in DRIVER_KINDS:
             raise ValueError(f"unknown drivers {self.drivers!r}; expected one of {list(DRIVER_KINDS)}")
+        if self.bounds not in BOUND_KINDS:
+            raise ValueError(f"unknown shield bounds {self.bounds!r}; expected one of {list(BOUND_KINDS)}")
 
 
 def load_policy(spec: str) -> Policy:
@@ -139,7 +142,7 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
         raise
     summary = {
         "shield": cfg.shield, "horizon": cfg.horizon, "policy": cfg.policy, "seed": cfg.seed,
-        "drivers": cfg.drivers, "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
+        "drivers": cfg.drivers, "bounds": cfg.bounds, "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
         "lateral_tolerance": LATERAL_TOLERANCE, "rechecked": cfg.recheck,
         "modes": modes,
         "violations": int(sum(m["violations"] for m in modes.values())),
@@ -153,7 +156,7 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
 def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict:
     env = make_env(mode, drivers=cfg.drivers)
     if cfg.shield != "none":
-        shield = Shield(cfg.shield, cfg.horizon)
+        shield = Shield(cfg.shield, cfg.horizon, drivers=cfg.bounds)
         rec.lateral_margin = shield.settings.lateral_margin
         env = ShieldWrapper(env, shield, on_decision=rec.on_decision)
     reset_seeds = episode_seeds(cfg.seed, mode, cfg.episodes)

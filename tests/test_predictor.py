@@ -371,7 +371,7 @@ def test_a_late_cut_in_gets_a_branch_of_its_own(empty_env):
     ego.target_speed = 10.0
     car = place(env, ("b", "c", 0), 120.0, 23.0, target_speed=25.0)
     car.timer = car.LANE_CHANGE_DELAY - 1.5 / env.unwrapped.config["simulation_frequency"]  # fires at steps 2, 18
-    shield = Shield("optimisation", 7)
+    shield = Shield("optimisation", 7, drivers="nominal")
     shield.predictor.bind(env)
     snap = shield.predictor.snapshot(env)
     steps = [neighbour_params(snap, car, snap.branch(False, late)[0])["switch_step"] for late in (False, True)]
@@ -418,7 +418,7 @@ def test_a_leader_may_leave_once_an_ego_turning_back_has_left_its_lane(empty_env
     assert tuple(ego.lane_index) == ("b", "c", 1)
     car = place(env, ("b", "c", 1), 39.5, 7.1, target_speed=25.0)
     car.timer = car.LANE_CHANGE_DELAY - 10 / env.unwrapped.config["simulation_frequency"]  # fires once, mid-horizon
-    shield = Shield("optimisation", 7)
+    shield = Shield("optimisation", 7, drivers="nominal")
     shield.predictor.bind(env)
     snap = shield.predictor.snapshot(env)
     slot = snap.neighbours.index(car)

@@ -123,7 +123,7 @@ def test_verify_episodes_are_their_own_seed_stream():
 def test_recheck_refutes_an_inflated_claim_and_accepts_an_honest_one():
     env = shieldopt.make_env("hard", seed=3)
     env.reset()
-    decision = Shield("optimisation").certify_action(env, 1)
+    decision = Shield("optimisation", drivers="nominal").certify_action(env, 1)
     cert = decision.certificate.to_dict()
     assert cert["certified"]
     honest = recheck(env, cert, 0.5)
@@ -181,7 +181,7 @@ def test_a_traced_refutation_holds_now(seed, step):
     # traces one): the replayed decision must be certified and its re-check must hold.
     from shieldopt.wrapper import ShieldWrapper
     policy = verify_mod.load_policy("random")
-    shield = Shield("optimisation", 7)
+    shield = Shield("optimisation", 7, drivers="nominal")
     checked = []
 
     def on_decision(env, decision):
