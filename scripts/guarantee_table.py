@@ -10,14 +10,15 @@ import json
 import sys
 from pathlib import Path
 
-COLUMNS = ("drivers", "policy", "episodes", "collisions", "refuted / certified", "dead ends (causes)", "backups",
+COLUMNS = ("drivers", "policy", "shield (bounds)", "episodes", "collisions", "refuted / certified", "dead ends (causes)", "backups",
            "merge success", "step-limit episodes", "avg speed [m/s]", "interventions / decisions", "code (git)")
 
 
 def row(summary: dict) -> list[str]:
     (mode, m), = summary["modes"].items()
     causes = ", ".join(f"{k} {v}" for k, v in sorted(m.get("dead_end_causes", {}).items())) or "-"
-    return [summary.get("drivers", "nominal"), summary["policy"], f"{m['episodes']} {mode}", str(m["collisions"]),
+    shield = summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
+    return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}", str(m["collisions"]),
             f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
             f"{m['success_rate']:.2f}", str(m.get("step_limit_episodes", "-")), f"{m['avg_speed']:.2f}",
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
@@ -28,13 +29,17 @@ def main(argv=None) -> int:
     parser.add_argument("--dir", type=Path, default=Path("results/shield/guarantee"))
     parser.add_argument("--out", type=Path, default=Path("results/shield/guarantee.md"))
     args = parser.parse_args(argv)
-    summaries = [json.loads(p.read_text()) for p in sorted(args.dir.glob("*/summary.json"))]
+    summaries = [json.loads(p.read_text()) for p in args.dir.glob("*/*/summary.json")]
+    summaries.sort(key=lambda s: (s.get("drivers", "nominal"), s["policy"], s["shield"] != "optimisation",
+                                  s["shield"], s.get("bounds", "nominal")))
     if not summaries:
         print(f"no summary.json under {args.dir}", file=sys.stderr)
         return 2
-    lines = ["# The certificate as a guarantee: optimisation shield, T_n = 7",
+    lines = ["# The certificate as a guarantee: T_n = 7, hard mode",
              "",
-             "Every certificate re-checked against highway-env's vehicle logic from a copy of the state "
+             "The shield's bounds say whom its certificates hold for: `family`, every driver in SPEC §6.3's "
+             "box (the default since issue 17), or `nominal`, highway-env's default driver (the shield "
+             "before it). Every certificate re-checked against highway-env's vehicle logic from a copy of the state "
              "(with family drivers, the copy keeps each HDV's sampled parameters). Made by "
              "`bash scripts/shield_guarantee.sh && python scripts/guarantee_table.py`; each run's command "
              "is in its summary.json.",

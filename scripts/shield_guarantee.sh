@@ -1,16 +1,25 @@
 #!/usr/bin/env bash
-# Issue 17's table: the optimisation shield (T_n = 7) in hard mode under the benign and the adversarial
-# policies, every certificate re-checked, for nominal drivers and for the driver family (SPEC §6.3).
-# Writes results/shield/guarantee/DRIVERS_POLICY/summary.json; the table: scripts/guarantee_table.py.
-# EPISODES (default 100), POLICIES and DRIVERS narrow the run; SEED (default 13) picks verify's stream.
+# Issue 17's table: a shield in hard mode under the benign and the adversarial policies, every certificate
+# re-checked, for nominal drivers and for the driver family (SPEC §6.3).
+# Writes results/shield/guarantee/SHIELD-BOUNDS/DRIVERS_POLICY/summary.json (no shield: none/...); the
+# table: scripts/guarantee_table.py. Narrow the run with EPISODES (default 100), SEED (default 13, verify's
+# stream), SHIELDS (default optimisation; also heuristic, none), BOUNDS (whom the shield's certificates
+# hold for, default family; also nominal, highway-env's driver), DRIVERS (default nominal family) and POLICIES.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-for drivers in ${DRIVERS:-nominal family}; do
-  for policy in ${POLICIES:-idle rule random faster safe-sacd}; do
-    "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode hard --episodes "${EPISODES:-100}" --seed "${SEED:-13}" \
-      --policy "$policy" --shield optimisation --drivers "$drivers" \
-      --out "results/shield/guarantee/${drivers}_${policy}" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
-    rm -f "results/shield/guarantee/${drivers}_${policy}/certificates.jsonl"  # ~10 MB a run; the command remakes it
-    echo "done ${drivers} ${policy}"
+for shield in ${SHIELDS:-optimisation}; do
+  for bounds in ${BOUNDS:-family}; do
+    label="${shield}-${bounds}"
+    [ "$shield" = none ] && label=none
+    for drivers in ${DRIVERS:-nominal family}; do
+      for policy in ${POLICIES:-idle rule random faster safe-sacd}; do
+        out="results/shield/guarantee/${label}/${drivers}_${policy}"
+        "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode hard --episodes "${EPISODES:-100}" \
+          --seed "${SEED:-13}" --policy "$policy" --shield "$shield" --bounds "$bounds" --drivers "$drivers" \
+          --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
+        rm -f "$out/certificates.jsonl"  # ~10 MB a run; the command remakes it
+        echo "done ${label} ${drivers} ${policy}"
+      done
+    done
   done
 done

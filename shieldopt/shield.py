@@ -564,7 +564,8 @@ class Shield:
         execute it: a state that could not be predicted was met with braking instead); "unmodelled" (it fails on the bound on the
         unmodelled vehicles, or on a vehicle the plan did not model); "untraced" (the plan's
         roll-out does not reach the present); "prediction" (a vehicle is where no branch of the
-        plan's roll-out put it: the failing one if it is, else the one off by most); and, where
+        plan's roll-out put it, nor between its worlds' bounds: the failing one if it is, else the
+        one off by most); and, where
         every prediction held, yet the plan one step on fails, so that the terminal condition did
         not carry it over: "cut_in" (it fails in a cut-in branch only, a lane change that only
         the longer window admits) or "not_invariant" (the main roll-out fails).
@@ -579,10 +580,18 @@ class Shield:
             alive = {id(v) for v in base.road.vehicles}
             named = [(0, base.vehicle, "the ego")] + [(1 + j, v, f"vehicle {j} of the plan")
                                                      for j, v in enumerate(plan.neighbours) if v is not None]
+            # With driver bounds the worlds' roll-outs bound each vehicle's x: anywhere between is predicted.
+            bounded = snap.upper_rows is not None
             for row, v, name in named:
-                if id(v) in alive:
-                    errors[id(v)] = (min(math.hypot(float(v.position[0]) - t[row, 0, m], float(v.position[1]) - t[row, 1, m])
-                                         for t in trajs), name)
+                if id(v) not in alive:
+                    continue
+                x, y = float(v.position[0]), float(v.position[1])
+                if bounded:
+                    xs = [t[row, 0, m] for t in trajs]
+                    dx = max(min(xs) - x, x - max(xs), 0.0)
+                    errors[id(v)] = (math.hypot(dx, min(abs(y - t[row, 1, m]) for t in trajs)), name)
+                else:
+                    errors[id(v)] = (min(math.hypot(x - t[row, 0, m], y - t[row, 1, m]) for t in trajs), name)
         failing = snap.neighbours[obj] if obj is not None and obj < n else None
         worst = max(errors.values(), key=lambda e: e[0]) if errors else None
         result = {"object": obj, "vehicle_error": None if worst is None else worst[0]}
