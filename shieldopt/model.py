@@ -92,8 +92,29 @@ def neighbour_offset(n: int, i):
     return len(EGO_PARAMS) + i * (len(NEIGHBOUR_PARAMS) + 2 * slot_size(n))
 
 
+# After the N neighbour blocks: the merge lane's obstacle (or, where there is none, a far-away absent one).
+OBSTACLE_PARAMS = ("obstacle_x", "obstacle_y", "obstacle_present")
+
+
+def obstacle_index(n: int, name: str) -> int:
+    """Where the OBSTACLE_PARAMS entry `name` sits in p."""
+    return neighbour_offset(n, n) + OBSTACLE_PARAMS.index(name)
+
+
 def param_size(n: int) -> int:
-    return neighbour_offset(n, n) + 3  # the N neighbour blocks, then the obstacle's x, y and presence
+    return neighbour_offset(n, n) + len(OBSTACLE_PARAMS)
+
+
+# The terminal vector (build_final): the ego's final speed and x, then per object (the N neighbours,
+# then the obstacle) its final speed and its x less the ego's.
+def terminal_speed(terminal, j: int):
+    """Object j's final speed, from a terminal vector."""
+    return terminal[2 + 2 * j]
+
+
+def terminal_offset(terminal, j: int):
+    """Object j's final x less the ego's, from a terminal vector."""
+    return terminal[3 + 2 * j]
 
 
 @dataclass(frozen=True)
@@ -434,7 +455,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         base = neighbour_offset(n, i)
         nb.append(dict(zip(NEIGHBOUR_PARAMS, [p_sym[base + k] for k in range(n_nb)])))
         slots.append([p_sym[base + n_nb + r * n_slot: base + n_nb + (r + 1) * n_slot] for r in range(2)])
-    obs_x, obs_y, obs_present = p_sym[n_p - 3], p_sym[n_p - 2], p_sym[n_p - 1]
+    obs_x, obs_y, obs_present = (p_sym[obstacle_index(n, name)] for name in OBSTACLE_PARAMS)
     obstacle = (obs_x, obs_y, obs_present, _ramp_centre_y(g, obs_x))
 
     states = [tuple(s_sym[4 * i + k] for k in range(4)) for i in range(n + 1)]
@@ -523,7 +544,8 @@ def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
     """
     n = spec.n_neighbours
     z, p = ca.SX.sym("z", 4 * (n + 1)), ca.SX.sym("p", param_size(n))
-    ego_route, obs_x, obs_y = p[1], p[-3], p[-2]
+    ego_route = p[EGO_PARAMS.index("target_route")]
+    obs_x, obs_y = p[obstacle_index(n, "obstacle_x")], p[obstacle_index(n, "obstacle_y")]
     states = [tuple(z[4 * i + k] for k in range(4)) for i in range(n + 1)]
     ego = states[0]
     terminal = [ego[3], ego[0]]
@@ -776,7 +798,7 @@ def attach_sensitivities(preds: list[Prediction], outs, t: int) -> None:
         dx_du = jx[:, c * t:(c + 1) * t]  # (M, T)
         signs = np.empty(p.traj.shape[0])  # the neighbours' sides, then the obstacle's
         signs[:-1] = np.sign(p.traj[1:, 0, 0] - p.traj[0, 0, 0])
-        signs[-1] = np.sign(p.terminal[-1])
+        signs[-1] = np.sign(terminal_offset(p.terminal, len(signs) - 1))  # the obstacle's
         p.jac_gaps = -signs[:, None, None] * dx_du[None, :, :]
         p.jac_a = ja[:, c * t:(c + 1) * t]
         p.jac_v_ego = jv[:, c * t:(c + 1) * t].reshape(-1)

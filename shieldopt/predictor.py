@@ -17,7 +17,8 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
-                             mapped, neighbour_offset, neighbour_rows_index, param_size, second_change_columns,
+                             OBSTACLE_PARAMS, mapped, neighbour_offset, neighbour_rows_index, obstacle_index,
+                             param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.physics import OWN_STANDSTILL, DriverBounds
 from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
@@ -284,9 +285,11 @@ class Predictor:
             self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
             modelled.append((j, base_p, v, i, target_lane, switch))
         if obstacle is not None:
-            params[-3:] = (obstacle.position[0], obstacle.position[1], 1.0)
+            obstacle_entries = (obstacle.position[0], obstacle.position[1], 1.0)
         else:
-            params[-3:] = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
+            obstacle_entries = (ego.position[0] - ABSENT_OFFSET, ABSENT_OFFSET, 0.0)
+        for name, value in zip(OBSTACLE_PARAMS, obstacle_entries):
+            params[obstacle_index(n, name)] = value
         if not (np.all(np.isfinite(z0)) and np.all(np.isfinite(params))):
             raise StateError("the environment state holds NaN or inf")
         alternatives = []  # mobil_alternatives, worked out with the first version of the branch

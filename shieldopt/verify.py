@@ -142,7 +142,9 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
         raise
     summary = {
         "shield": cfg.shield, "horizon": cfg.horizon, "policy": cfg.policy, "seed": cfg.seed,
-        "drivers": cfg.drivers, "bounds": cfg.bounds, "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
+        "drivers": cfg.drivers, "bounds": cfg.bounds,
+        "shield_settings": None if cfg.shield == "none" else Shield(cfg.shield, cfg.horizon, drivers=cfg.bounds).describe(),
+        "tolerance": cfg.tolerance, "relative_tolerance": RELATIVE_TOLERANCE,
         "lateral_tolerance": LATERAL_TOLERANCE, "rechecked": cfg.recheck,
         "modes": modes,
         "violations": int(sum(m["violations"] for m in modes.values())),
