@@ -1,11 +1,13 @@
 """Experiment grids: methods × shields × T_n × seeds, each run a curriculum easy → medium → hard.
 
-    python -m agents.experiments GRID [--jobs 2] [--ray] [--root results/runs] [--list]
+    python -m agents.experiments GRID [--jobs 2] [--ray] [--root ROOT] [--list]
 
 A run lives in ROOT/<run>/<mode>/: agents.train's files plus test.json, the
 SPEC §1 test metrics of that stage's final policy. A stage with test.json is
 skipped and one with a checkpoint resumes, so the same command picks up an
-interrupted grid. The medium and hard stages start from the weights of the
+interrupted grid; a stage finished under another budget stops the grid before
+it starts (use another ROOT). `--list` prints each run's stages as done,
+started or to do. The medium and hard stages start from the weights of the
 stage before (--init-from). Runs are independent chains: they go to a process
 pool of --jobs workers, or to a Ray cluster with --ray.
 """
@@ -13,6 +15,7 @@ pool of --jobs workers, or to a Ray cluster with --ray.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -34,9 +37,16 @@ class Budget:
     easy: int = 20_000
     medium: int = 10_000
     hard: int = 10_000
-    eval_episodes: int = 10  # every 50 training episodes
+    eval_episodes: int = 10  # per evaluation, on the fixed validation ("eval") seeds
     test_episodes: int = 100  # SPEC §1: at least 100 per mode
     checkpoint_every: int = 2_000
+    # Evaluations per stage, evenly spaced in env steps (the last one at the stage's end); 0 evaluates
+    # every 50 training episodes as the paper does, whose count per stage depends on episode lengths.
+    eval_points: int = 0
+
+    def eval_every_steps(self, mode: str) -> int:
+        """agents.train's --eval-every-steps for a stage: at least `eval_points` evaluations in it, 0 for off."""
+        return max(1, getattr(self, mode) // self.eval_points) if self.eval_points else 0
 
 
 @dataclass(frozen=True)
@@ -72,10 +82,48 @@ GRIDS: dict[str, tuple[list[Run], Budget]] = {
     # Safe SACD with the optimisation shield at T_n = 7 alone: the headline row, to re-train after a
     # change of the shield without the rest of the grid.
     "safe_sacd": ([r for r in HEADLINE if r.shield == "optimisation"], Budget()),
+    # Issue 20: the paper grid at one revision and a real budget. The headline rows (SAC-Discrete and
+    # Safe SACD with both shields at T_n = 7) have 3 seeds and every other row 1; 300 test episodes
+    # per mode (SPEC §1 asks for 100; issue 20 for 300 in the headline rows); 25 evaluation points per stage.
+    "issue20": (HEADLINE + TABLE3[len(HEADLINE):] + BASELINES,
+                Budget(easy=100_000, medium=100_000, hard=100_000, eval_episodes=10, test_episodes=300,
+                       checkpoint_every=5_000, eval_points=25)),
     # A few hundred steps per stage, for the tests and for trying the runner out.
     "smoke": ([Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0)],
               Budget(easy=300, medium=150, hard=150, eval_episodes=1, test_episodes=2, checkpoint_every=100)),
 }
+# Where a grid's runs go unless --root says otherwise. Issue 20's grid has a folder of its own, so that
+# its stages are never mixed with (or skipped for) the older grid's in results/runs.
+ROOTS = {"issue20": "results/runs_issue20"}
+DEFAULT_ROOT = "results/runs"
+
+
+def default_root(grid: str) -> str:
+    return ROOTS.get(grid, DEFAULT_ROOT)
+
+
+class GridError(ValueError):
+    """A run folder that the grid cannot go on from: unreadable, or made with another budget."""
+
+
+def stage_status(run: Run, budget: Budget, root: str) -> dict[str, str]:
+    """{mode: 'done' | 'started' | 'to do'} of one run's stages; GridError if a finished one used another budget."""
+    status = {}
+    for mode in CURRICULUM:
+        stage = Path(root) / run.name / mode
+        test = stage / "test.json"
+        if test.exists():
+            try:
+                recorded = json.loads(test.read_text())["budget"]
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise GridError(f"{test}: unreadable ({type(exc).__name__}); delete it to redo the stage") from None
+            # Fields added to Budget since a stage ran take their defaults, which keep the old behaviour.
+            if {**asdict(Budget()), **recorded} != asdict(budget):
+                raise GridError(f"{test} was made with another budget ({recorded}); use another --root")
+            status[mode] = "done"
+        else:
+            status[mode] = "started" if (stage / "checkpoint.pt").exists() or (stage / "model.pt").exists() else "to do"
+    return status
 
 
 def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
@@ -98,7 +146,8 @@ def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
         cfg = TrainConfig(algo=run.algo, shield=run.shield, horizon=run.horizon, mode=mode,
                           steps=getattr(budget, mode), seed=run.seed, out=str(out),
                           init_from=None if previous is None else str(previous / "model.pt"),
-                          eval_episodes=budget.eval_episodes, checkpoint_every=budget.checkpoint_every,
+                          eval_episodes=budget.eval_episodes, eval_every_steps=budget.eval_every_steps(mode),
+                          checkpoint_every=budget.checkpoint_every,
                           workers=workers, sacd=sacd)
         previous = out
         if (out / "test.json").exists():
@@ -127,6 +176,8 @@ def _worker(run: Run, budget: Budget, root: str, workers: int = 1) -> tuple[str,
 
 def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False) -> int:
     runs, budget = GRIDS[name]
+    for run in runs:  # before anything starts: a stale or broken stage would otherwise fail hours in
+        stage_status(run, budget, root)
     Path(root).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(root) / f"grid_{name}.json", {"grid": name, "budget": asdict(budget),
                                                           "runs": [{"name": r.name, **asdict(r)} for r in runs],
@@ -163,7 +214,8 @@ def main(argv=None) -> int:
 
     p = Parser(prog="python -m agents.experiments", description=__doc__.splitlines()[0])
     p.add_argument("grid", help=" | ".join(GRIDS))
-    p.add_argument("--root", default="results/runs", help="folder that holds one sub-folder per run")
+    p.add_argument("--root", help=f"folder that holds one sub-folder per run (default {DEFAULT_ROOT}, "
+                                  f"for issue20 {ROOTS['issue20']})")
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel on this machine")
     p.add_argument("--ray", action="store_true", help="run on the Ray cluster at $RAY_ADDRESS (or a local one)")
     p.add_argument("--list", action="store_true", help="print the grid's runs and budget, run nothing")
@@ -173,17 +225,23 @@ def main(argv=None) -> int:
     if args.jobs <= 0:
         p.error(f"--jobs must be positive, got {args.jobs}")
     runs, budget = GRIDS[args.grid]
-    if args.list:
-        print(f"budget: {asdict(budget)}")
-        for r in runs:
-            print(r.name)
-        return 0
-    if args.ray:
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            p.error("--ray needs Ray: pip install 'ray[default]'")
-    return run_grid(args.grid, args.root, args.jobs, args.ray)
+    root = args.root or default_root(args.grid)
+    try:
+        if args.list:
+            print(f"grid {args.grid}: {len(runs)} runs in {root}; budget: {asdict(budget)}")
+            for r in runs:
+                status = stage_status(r, budget, root)
+                print(f"{r.name:<24} " + "  ".join(f"{mode}: {s}" for mode, s in status.items()))
+            return 0
+        if args.ray:
+            try:
+                import ray  # noqa: F401
+            except ImportError:
+                p.error("--ray needs Ray: pip install 'ray[default]'")
+        return run_grid(args.grid, root, args.jobs, args.ray)
+    except GridError as exc:
+        print(f"agents.experiments: error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

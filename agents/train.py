@@ -3,6 +3,7 @@
     python -m agents.train --algo sacd --shield none|heuristic|optimisation --horizon 7
                            --mode easy|medium|hard --steps N --seed S --out DIR
                            [--workers 2] [--paper-settings] [--init-from CKPT] [--resume]
+                           [--eval-every-episodes 50 | --eval-every-steps N]
 
 Writes DIR/config.json (the resolved config, with the seed streams),
 DIR/metrics.csv (one row per training episode and per evaluation),
@@ -65,6 +66,7 @@ class TrainConfig:
     out: str = "runs/sacd"
     init_from: str | None = None  # checkpoint whose weights start this run (curriculum)
     eval_every_episodes: int = 50  # the paper's evaluation interval
+    eval_every_steps: int = 0  # > 0: evaluate every this many env steps instead, a fixed number of points per run
     eval_episodes: int = 10  # episodes per evaluation, on fixed seeds
     checkpoint_every: int = 5000  # env steps
     workers: int = 2  # env processes (one per core of the 2-core machine); 1 = the env in this process
@@ -84,6 +86,17 @@ class TrainConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.seed < 0:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
+        if self.eval_every_steps < 0:
+            raise ValueError(f"--eval-every-steps must be non-negative, got {self.eval_every_steps}")
+
+    def evaluation_due(self, step: int, episode: int, episode_ended: bool) -> bool:
+        """Whether a periodic evaluation is due after env step `step` (training episode `episode`).
+
+        By steps, the last step is left to the final evaluation that every run ends with.
+        """
+        if self.eval_every_steps:
+            return step % self.eval_every_steps == 0 and step < self.steps
+        return episode_ended and episode % self.eval_every_episodes == 0
 
     @property
     def spec(self) -> EnvSpec:
@@ -186,10 +199,10 @@ class Run:
         if done:
             self.episode += 1
             self.logs[worker].close(self.step, self.episode, info)
-            if self.episode % self.cfg.eval_every_episodes == 0:
-                t0 = time.perf_counter()
-                self.evaluator.submit(payload(), self.step, self.episode)
-                self.eval_wait_s += time.perf_counter() - t0
+        if self.cfg.evaluation_due(self.step, self.episode, done):
+            t0 = time.perf_counter()
+            self.evaluator.submit(payload(), self.step, self.episode)
+            self.eval_wait_s += time.perf_counter() - t0
 
     def collect_evaluations(self, wait: bool = False) -> None:
         t0 = time.perf_counter()
@@ -487,6 +500,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="env processes (default 2, one per core); 1 steps the env in this process")
     p.add_argument("--eval-inline", action="store_true", help="evaluate in this process, pausing training")
     p.add_argument("--eval-every-episodes", type=int, default=50)
+    p.add_argument("--eval-every-steps", type=int, default=0,
+                   help="evaluate every N env steps instead of every --eval-every-episodes episodes (0: off)")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=5000)
     p.add_argument("--paper-settings", action="store_true",
@@ -512,7 +527,8 @@ def main(argv=None) -> int:
     try:
         cfg = TrainConfig(algo=args.algo, shield=args.shield, horizon=args.horizon, mode=args.mode,
                           steps=args.steps, seed=args.seed, out=args.out, init_from=args.init_from,
-                          eval_every_episodes=args.eval_every_episodes, eval_episodes=args.eval_episodes,
+                          eval_every_episodes=args.eval_every_episodes, eval_every_steps=args.eval_every_steps,
+                          eval_episodes=args.eval_episodes,
                           checkpoint_every=args.checkpoint_every, workers=args.workers,
                           eval_in_worker=not args.eval_inline, sacd=sacd_config(args))
         result = train(cfg, resume=args.resume)
