@@ -15,18 +15,24 @@ from agents.workers import run_episodes
 EVAL_SEED = 0
 TEST_SEED = 0
 
-__all__ = ["EVAL_SEED", "TEST_SEED", "run_episodes", "summarise", "test_policy"]
+__all__ = ["EVAL_SEED", "TEST_SEED", "run_episodes", "evaluate_stream", "summarise", "test_policy"]
 
 
 def test_policy(model_path, make_env, episodes: int, mode: str, seed: int = TEST_SEED) -> dict:
     """Run the checkpoint's greedy policy for `episodes` test episodes of `make_env()` (traffic `mode`)."""
-    policy = checkpoint.load_policy(model_path)
+    return evaluate_stream(checkpoint.load_policy(model_path), make_env, "test", mode, episodes, seed)
+
+
+def evaluate_stream(policy, make_env, purpose: str, mode: str, episodes: int, seed: int) -> dict:
+    """Summary of `policy(env, rng, obs)` on the first `episodes` episodes of the (purpose, mode, seed) stream."""
     env = make_env()
     rng = np.random.default_rng(0)
-    seeds = seed_streams.episode_seeds("test", mode, seed, episodes)
-    per_episode = run_episodes(lambda obs: policy(env, rng, obs), env, seeds)
-    env.close()
-    return {**summarise(per_episode), "seed_stream": seed_streams.describe("test", mode, seed)}
+    seeds = seed_streams.episode_seeds(purpose, mode, seed, episodes)
+    try:
+        per_episode = run_episodes(lambda obs: policy(env, rng, obs), env, seeds)
+    finally:
+        env.close()
+    return {**summarise(per_episode), "seed_stream": seed_streams.describe(purpose, mode, seed)}
 
 
 def summarise(per_episode: list[dict]) -> dict:
