@@ -1,16 +1,17 @@
-"""Pick the best Safe SACD agent of the recorded runs and ship it as `shieldopt verify`'s default policy.
+"""Pick the Safe SACD agent to ship by the rule fixed in advance, and make it `shieldopt verify`'s default policy.
 
-    python scripts/ship_default_policy.py [--root results/runs] [--prefix sacd_opt_T7_s]
+    python scripts/ship_default_policy.py [--root results/runs_issue20] [--episodes 100] [--out PATH.npz]
 
-Candidates are the final curriculum stage (hard) of every seed of the prefix.
-The best has the fewest test collisions, then the highest test speed. Writes
-shieldopt/data/safe_sacd.npz (the weights, through export_policy.py) and safe_sacd.json (where they came from).
+The rule is `agents.selection.RULE`: among the Safe SACD runs with the optimisation
+shield at T_n = 7, the final policy with no collision and the highest mean return on
+the validation episodes of every mode; test seeds are never used. Writes
+shieldopt/data/safe_sacd.npz (the weights, through export_policy.py) and
+safe_sacd.json (the source, the rule, every candidate's validation figures).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -20,31 +21,34 @@ from shieldopt.io import atomic_write_json
 from shieldopt.provenance import provenance
 from shieldopt.verify import SHIPPED_POLICIES
 
+from agents.experiments import default_root
+from agents.selection import DEFAULT_EPISODES, select
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--root", type=Path, default=Path("results/runs"))
-    p.add_argument("--prefix", default="sacd_opt_T7_s")
+    p.add_argument("--root", type=Path, default=Path(default_root("issue20")))
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES, help="validation episodes per mode")
+    p.add_argument("--out", type=Path, default=SHIPPED_POLICIES["safe-sacd"], help="the weights file to write")
+    p.add_argument("--check", type=int, default=20_000, help="observations export_policy compares the policies on")
     args = p.parse_args(argv)
-    candidates = []
-    for test_path in sorted(args.root.glob(f"{args.prefix}*/hard/test.json")):
-        test = json.loads(test_path.read_text())["test"]
-        candidates.append((test["collisions"], -test["avg_speed"], test_path.parent, test))
-    if not candidates:
-        print(f"ship_default_policy: error: no finished {args.prefix}*/hard runs under {args.root}", file=sys.stderr)
+    try:
+        stage, record = select(args.root, args.episodes)
+    except (ValueError, OSError) as exc:
+        print(f"ship_default_policy: error: {exc}", file=sys.stderr)
         return 2
-    collisions, _, stage, test = min(candidates, key=lambda c: c[:2])
-    target = SHIPPED_POLICIES["safe-sacd"]
-    summary = {k: test[k] for k in ("episodes", "collisions", "collision_ci95", "avg_speed", "success_rate")}
-    atomic_write_json(target.with_suffix(".json"), {
-        "source": str(stage / "model.pt"), "rule": "fewest hard-mode test collisions, then highest test speed",
-        "candidates": [str(c[2]) for c in candidates], "hard_test": summary, "provenance": provenance()})
+    atomic_write_json(args.out.with_suffix(".json"), {
+        "source": str(stage / "model.pt"), "rule": record["rule"], "validation_episodes_per_mode": args.episodes,
+        "candidates": record["candidates"], "provenance": provenance()})
     # The shipped policy is plain weights: export_policy converts the checkpoint, checks that numpy
     # and torch choose the same actions, and adds the weights' sha256 to the .json written above.
-    code = export_policy.main(["--checkpoint", str(stage / "model.pt"), "--out", str(target)])
+    code = export_policy.main(["--checkpoint", str(stage / "model.pt"), "--out", str(args.out),
+                               "--check", str(args.check)])
     if code:
         return code
-    print(f"shipped {stage / 'model.pt'} as {target}: hard test {collisions} collisions, {test['avg_speed']:.2f} m/s")
+    pick = record["candidates"][record["pick"]]
+    print(f"shipped {stage / 'model.pt'} as {args.out}: {pick['collisions']} validation collisions, "
+          f"mean validation return {pick['return']:.2f}")
     return 0
 
 
