@@ -15,7 +15,6 @@ pool of --jobs workers, or to a Ray cluster with --ray.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -24,7 +23,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from shieldopt.io import atomic_write_json
+from shieldopt.io import atomic_write_json, read_json
 from shieldopt.provenance import provenance
 
 CURRICULUM = ("easy", "medium", "hard")
@@ -103,7 +102,7 @@ def default_root(grid: str) -> str:
 
 
 class GridError(ValueError):
-    """A run folder that the grid cannot go on from: unreadable, or made with another budget."""
+    """A finished stage that the grid cannot go on from: made with another budget, or without one recorded."""
 
 
 def stage_status(run: Run, budget: Budget, root: str) -> dict[str, str]:
@@ -114,9 +113,9 @@ def stage_status(run: Run, budget: Budget, root: str) -> dict[str, str]:
         test = stage / "test.json"
         if test.exists():
             try:
-                recorded = json.loads(test.read_text())["budget"]
-            except (OSError, ValueError, KeyError, TypeError) as exc:
-                raise GridError(f"{test}: unreadable ({type(exc).__name__}); delete it to redo the stage") from None
+                recorded = read_json(test)["budget"]  # an unreadable file: read_json's ValueError
+            except (KeyError, TypeError):
+                raise GridError(f"{test}: no budget recorded; delete it to redo the stage") from None
             # Fields added to Budget since a stage ran take their defaults, which keep the old behaviour.
             if {**asdict(Budget()), **recorded} != asdict(budget):
                 raise GridError(f"{test} was made with another budget ({recorded}); use another --root")
@@ -239,7 +238,7 @@ def main(argv=None) -> int:
             except ImportError:
                 p.error("--ray needs Ray: pip install 'ray[default]'")
         return run_grid(args.grid, root, args.jobs, args.ray)
-    except GridError as exc:
+    except ValueError as exc:  # GridError, or a stage's unreadable test.json
         print(f"agents.experiments: error: {exc}", file=sys.stderr)
         return 2
 

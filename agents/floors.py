@@ -16,7 +16,6 @@ A cell whose test.json already holds --episodes episodes is skipped.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -24,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from shieldopt.drivers import POLICIES
-from shieldopt.io import atomic_write_json
+from shieldopt.io import atomic_write_json, read_json
 from shieldopt.provenance import provenance
 
 from agents.evaluation import TEST_SEED, evaluate_stream
@@ -57,9 +56,9 @@ def done(floor: Floor, root: Path, episodes: int) -> bool:
     if not path.exists():
         return False
     try:
-        return json.loads(path.read_text())["test"]["episodes"] == episodes
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: unreadable ({type(exc).__name__}); delete it to redo the row") from None
+        return read_json(path)["test"]["episodes"] == episodes
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: unreadable (no {exc}); delete it to redo the row") from None
 
 
 def run_floor(floor: Floor, root: Path, episodes: int) -> str:

@@ -20,14 +20,13 @@ from __future__ import annotations
 import argparse
 import csv
 import io
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from shieldopt.io import atomic_write_bytes, atomic_write_text
+from shieldopt.io import atomic_write_bytes, atomic_write_text, read_json
 
 from agents.aggregate import iqm_ci, mean_band
 from agents.evaluation import summarise
@@ -81,13 +80,6 @@ COLUMNS = ("method", "mode", "seeds", "episodes", "collisions", "collision_rate"
 
 def method_of(test: dict) -> Method:
     return Method(test["algo"], test["shield"], test["horizon"] if test["shield"] != "none" else 7)
-
-
-def read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ReportError(f"{path}: unreadable ({type(exc).__name__})") from None
 
 
 def load_stages(root: Path) -> dict[tuple[Method, str], list[Stage]]:
@@ -363,7 +355,7 @@ def main(argv=None) -> int:
         if not args.root.is_dir():
             raise ReportError(f"no runs folder {args.root}")
         written = write_report(args.root, args.out)
-    except ReportError as exc:
+    except ValueError as exc:  # ReportError, or read_json's unreadable file
         print(f"agents.report: error: {exc}", file=sys.stderr)
         return 2
     for path in written:

@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import sys
 from pathlib import Path
 
-from shieldopt.io import atomic_write_json
+from shieldopt.io import atomic_write_json, read_json
 from shieldopt.provenance import provenance
 
 from agents import checkpoint
@@ -47,20 +46,13 @@ class SelectionError(ValueError):
     """A runs folder the rule cannot be applied to: a clear line instead of a traceback."""
 
 
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise SelectionError(f"{path}: unreadable ({type(exc).__name__})") from None
-
-
 def candidates(root: Path) -> list[Path]:
     """The final stages of the candidate runs under `root` that have a model.pt, by run name."""
     if not root.is_dir():
         raise SelectionError(f"no runs folder {root}")
     found = []
     for config_path in sorted(root.glob(f"*/{FINAL_STAGE}/config.json")):
-        config = _read_json(config_path)
+        config = read_json(config_path)
         if all(config.get(k) == v for k, v in CANDIDATE.items()) and (config_path.parent / "model.pt").exists():
             found.append(config_path.parent)
     if not found:
@@ -76,10 +68,10 @@ def validate(stage: Path, episodes: int) -> dict:
     digest = hashlib.sha256(model.read_bytes()).hexdigest()
     cache = stage / "validation.json"
     if cache.exists():
-        cached = _read_json(cache)
+        cached = read_json(cache)
         if cached.get("model_sha256") == digest and cached.get("episodes") == episodes:
             return cached
-    config = _read_json(stage / "config.json")
+    config = read_json(stage / "config.json")
     policy = checkpoint.load_policy(model)
     modes = {}
     for mode in CURRICULUM:
