@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,3 +129,18 @@ def test_a_missing_or_empty_runs_folder_is_a_one_line_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["--root", str(tmp_path / "empty"), "--out", str(tmp_path / "out")]) == 2
     assert "no finished stage" in capsys.readouterr().err
+
+
+def test_plot_curves_draws_one_band_per_method_from_run_folders(report, tmp_path, monkeypatch, capsys):
+    root, _ = report
+    for seed in RETURNS:  # the fake stages have no config.json: write what agents.train would
+        (root / f"sacd_opt_T7_s{seed}" / "hard" / "config.json").write_text(json.dumps(
+            {"algo": "sacd", "shield": "optimisation", "horizon": 7, "mode": "hard", "seed": seed}))
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "scripts"))
+    import plot_curves
+
+    out = tmp_path / "curves.png"
+    assert plot_curves.main([str(root / f"sacd_opt_T7_s{s}" / "hard") for s in RETURNS] + ["--out", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    assert plot_curves.main([str(root / "floor_idle_none" / "hard"), "--out", str(out)]) == 2  # no config.json
+    assert "unreadable" in capsys.readouterr().err
