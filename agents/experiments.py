@@ -72,19 +72,20 @@ HEADLINE = _seeds(*[[Run("sacd", "optimisation", 7, s), Run("sacd", "heuristic",
 TABLE3 = HEADLINE + [Run("sacd", shield, h, 0) for h in (3, 9) for shield in ("optimisation", "heuristic")]
 BASELINES = [Run(algo, "none", 7, 0) for algo in ("ppo", "a2c", "acktr")]
 TABLE4 = [r for r in HEADLINE if r.shield != "heuristic"] + BASELINES
+PAPER_RUNS = HEADLINE + TABLE3[len(HEADLINE):] + BASELINES  # both tables, each run once
 
 GRIDS: dict[str, tuple[list[Run], Budget]] = {
     "table3": (TABLE3, Budget()),
     "table4": (TABLE4, Budget()),
     # Both tables; runs they share (SAC-Discrete, Safe SACD T_n = 7) are trained once.
-    "paper": (HEADLINE + TABLE3[len(HEADLINE):] + BASELINES, Budget()),
+    "paper": (PAPER_RUNS, Budget()),
     # Safe SACD with the optimisation shield at T_n = 7 alone: the headline row, to re-train after a
     # change of the shield without the rest of the grid.
     "safe_sacd": ([r for r in HEADLINE if r.shield == "optimisation"], Budget()),
     # Issue 20: the paper grid at one revision and a real budget. The headline rows (SAC-Discrete and
     # Safe SACD with both shields at T_n = 7) have 3 seeds and every other row 1; 300 test episodes
     # per mode (SPEC §1 asks for 100; issue 20 for 300 in the headline rows); 25 evaluation points per stage.
-    "issue20": (HEADLINE + TABLE3[len(HEADLINE):] + BASELINES,
+    "issue20": (PAPER_RUNS,
                 Budget(easy=100_000, medium=100_000, hard=100_000, eval_episodes=10, test_episodes=300,
                        checkpoint_every=5_000, eval_points=25)),
     # A few hundred steps per stage, for the tests and for trying the runner out.
