@@ -28,6 +28,15 @@ from shieldopt.traffic import MERGE_STANDSTILL_DISTANCE, MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
+# Why a neighbour changes lanes in a cut-in branch (Predictor._branch_change); certificates name them.
+BRANCH_RULES = {
+    "criterion_may_pass": "at a MOBIL firing in the horizon its safety criterion could pass (snapshot.possible_cut_ins)",
+    "may_abort": "a predicted change that highway-env's abort rule may still undo as a conflict closes in",
+    "speed_flips": "another candidate's ego target speed flips its MOBIL decision (mobil_alternatives)",
+    "abort_undone": "a predicted change the abort rule undoes: in the branch it goes on",
+    "may_stay": "a predicted change still to be decided: in the branch it stays",
+    "second_change": "after its predicted change, a further one towards the ego (snapshot.possible_second_change)",
+}
 
 
 class StateError(ValueError):
@@ -87,6 +96,19 @@ class Snapshot:
         if key not in self._branches:
             self._branches[key] = [self.upper_world(p) for p in [self.params] + lower]
         return lower + self._branches[key]
+
+    def branch_record(self, action: int) -> dict:
+        """What an action's roll-out was checked on besides its main branch, for its certificate: the
+        worlds (with driver bounds), and each cut-in branch's changes with the rule that made them."""
+        leaves = self.leaves_route(action)
+        versions = []
+        for late in (False, True):
+            if self.branch(leaves, late)[0] is None:
+                continue
+            versions.append({"version": "late" if late else "first", "changes": [
+                {"vehicle": j, "lane": list(lane), "step": int(step), "from_lane": list(origin), "rule": rule}
+                for j, lane, step, origin, rule in self._branches[(leaves, late)][2]]})
+        return {"worlds": ["lower", "upper"] if self.upper_rows is not None else ["nominal"], "cut_ins": versions}
 
     def upper_world(self, p: np.ndarray) -> np.ndarray:
         """p with every neighbour's IDM at its upper bound over the driver box."""
@@ -310,11 +332,12 @@ class Predictor:
                                              alternatives[0], aborted, leaving, ego_leaves, late)
                 if cut_in is not None:
                     changes.append((j, base_p, v, i, cut_in))
-            signature = tuple((j, tuple(lane), step, tuple(origin)) for j, _, _, _, (lane, step, origin) in changes)
+            signature = tuple((j, tuple(lane), step, tuple(origin), rule)
+                              for j, _, _, _, (lane, step, origin, rule) in changes)
             if not changes or signature == unless:
                 return None, [], signature
             b = params.copy()
-            for j, base_p, v, i, (lane, step, origin) in changes:
+            for j, base_p, v, i, (lane, step, origin, _) in changes:
                 block = b[base_p:base_p + n_nb + 2 * n_slot]
                 block[:] = 0.0
                 self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
@@ -327,34 +350,36 @@ class Predictor:
 
     def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
                        aborted, leaving, ego_leaves, late=False):
-        """The lane change (lane, step, origin lane) that neighbour v makes in the alternative branch, or None.
+        """The lane change (lane, step, origin lane, rule) that neighbour v makes in the alternative branch, or None.
 
         The origin lane is v's own, except for a second change: then it is the lane the first leads to.
-        With `late`, a possible cut-in comes at the last firing where it could.
+        With `late`, a possible cut-in comes at the last firing where it could. The rules, first
+        match (earliest change) wins, as BRANCH_RULES names them.
         """
         spec = self.spec
         passable = arrays.kept(("cut-ins", i, ego_leaves), lambda: possible_cut_ins(
             v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane, self.ego_braking,
             ego_leaves=ego_leaves, leaving=leaving))
         cut_in = (passable[-1] if late else passable[0]) if passable else None
+        rule = "criterion_may_pass" if cut_in is not None else None
         if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
                 and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0, arrays=arrays)):
-            cut_in = (v.lane_index, 0)  # the change may still be aborted as the conflict closes in
-        for other in (alternatives, aborted):
+            cut_in, rule = (v.lane_index, 0), "may_abort"  # the change may still be aborted as the conflict closes in
+        for other, name in ((alternatives, "speed_flips"), (aborted, "abort_undone")):
             if id(v) in other and (cut_in is None or other[id(v)][1] < cut_in[1]):
-                cut_in = other[id(v)]  # the earlier change is the one to fear
+                cut_in, rule = other[id(v)], name  # the earlier change is the one to fear
         # (a decision at step 0 is certain only for a known driver: with driver bounds it may go either way)
         undecided = 0 < switch or (self.bounds is not None and switch == 0)
         if (cut_in is None and undecided and switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
                 and Geometry.route_of(v.lane_index) in ego_routes):
-            cut_in = (v.lane_index, spec.n_steps)  # a decision still to come may go the other way: it stays
+            cut_in, rule = (v.lane_index, spec.n_steps), "may_stay"  # a decision still to come may go the other way
         if cut_in is not None:
-            return (*cut_in, v.lane_index)
+            return (*cut_in, v.lane_index, rule)
         second = possible_second_change(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
                                         target_lane, switch, self.ego_braking, ego_leaves=ego_leaves,
                                         leaving=leaving)
         # In the branch the car heads for its first target lane from the start, then changes again.
-        return None if second is None else (*second, target_lane)
+        return None if second is None else (*second, target_lane, "second_change")
 
     def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
         """MOBIL decisions that another candidate's ego target speed would change.

@@ -570,3 +570,17 @@ def test_a_turned_ego_near_the_merge_lane_end_is_not_held_to_its_box_against_the
     ego_box_reach = 2.5 * np.cos(0.6) + 1.0 * np.sin(0.6)
     box_after_first_step = obstacle.position[0] - 1.0 - (pred.traj[0, 0, 1] + ego_box_reach)
     assert pred.gaps[-1, 0] > box_after_first_step + 0.5
+
+
+def test_each_branch_names_the_rule_that_made_it():
+    from shieldopt.predictor import BRANCH_RULES
+    from shieldopt.shield import DRIVER_BOUNDS
+    env = shieldopt.make_env("hard", seed=3, drivers="family")
+    env.reset()
+    snap = Predictor(7, bounds=DRIVER_BOUNDS["family"]).snapshot(env)
+    record = snap.branch_record(1)
+    assert record["worlds"] == ["lower", "upper"]
+    changes = [c for version in record["cut_ins"] for c in version["changes"]]
+    assert changes and all(c["rule"] in BRANCH_RULES for c in changes)
+    assert {c["vehicle"] for c in changes} <= {j for j, v in enumerate(snap.neighbours) if v is not None}
+    assert Predictor(7).snapshot(env).branch_record(1)["worlds"] == ["nominal"]
