@@ -21,22 +21,12 @@ from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NE
                              param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.physics import OWN_STANDSTILL, DriverBounds
-from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, is_kind, lane_change_conflict,
-                                mobil_weighs, possible_cut_ins, possible_second_change, predicted_target_lane,
-                                reachable_from)
+from shieldopt.lane_changes import branch_change, lane_change_conflict, mobil_alternatives, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, along_lane, centre_y, changing_lanes, is_kind, reachable_from
 from shieldopt.traffic import MERGE_STANDSTILL_DISTANCE, MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 ABSENT_OFFSET = 1000.0  # [m] where a missing neighbour is parked, far from every lane
-# Why a neighbour changes lanes in a cut-in branch (Predictor._branch_change); certificates name them.
-BRANCH_RULES = {
-    "criterion_may_pass": "at a MOBIL firing in the horizon its safety criterion could pass (snapshot.possible_cut_ins)",
-    "may_abort": "a predicted change that highway-env's abort rule may still undo as a conflict closes in",
-    "speed_flips": "another candidate's ego target speed flips its MOBIL decision (mobil_alternatives)",
-    "abort_undone": "a predicted change the abort rule undoes: in the branch it goes on",
-    "may_stay": "a predicted change still to be decided: in the branch it stays",
-    "second_change": "after its predicted change, a further one towards the ego (snapshot.possible_second_change)",
-}
 
 
 class StateError(ValueError):
@@ -324,12 +314,13 @@ class Predictor:
             if ego_leaves and not ego_can_leave:
                 return None, [], ()
             if not alternatives:
-                alternatives.append(self.mobil_alternatives(neighbours, before_abort, arrays, index_of, ego_i,
-                                                            ego_targets, network))
+                alternatives.append(mobil_alternatives(neighbours, before_abort, arrays, index_of, ego_i, ego_targets,
+                                                       network, spec.dt, spec.n_steps))
             changes = []
             for j, base_p, v, i, target_lane, switch in modelled:
-                cut_in = self._branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
-                                             alternatives[0], aborted, leaving, ego_leaves, late)
+                cut_in = branch_change(v, arrays, i, ego_i, ego_routes, target_lane, switch, targets,
+                                       alternatives[0], aborted, leaving, ego_leaves, late, dt=spec.dt,
+                                       n_steps=spec.n_steps, ego_braking=self.ego_braking)
                 if cut_in is not None:
                     changes.append((j, base_p, v, i, cut_in))
             signature = tuple((j, tuple(lane), step, tuple(origin), rule)
@@ -347,66 +338,6 @@ class Predictor:
         return Snapshot(z0, params, neighbours, obstacle, ego_targets, digest, ego_route,
                         self.unmodelled_envelope(base, neighbours, lanes, lane_of) if self.bound_unmodelled else None,
                         build_branch, upper_rows=None if self.bounds is None else neighbour_rows_index(n, "upper"))
-
-    def _branch_change(self, v, arrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
-                       aborted, leaving, ego_leaves, late=False):
-        """The lane change (lane, step, origin lane, rule) that neighbour v makes in the alternative branch, or None.
-
-        The origin lane is v's own, except for a second change: then it is the lane the first leads to.
-        With `late`, a possible cut-in comes at the last firing where it could. The rules, first
-        match (earliest change) wins, as BRANCH_RULES names them.
-        """
-        spec = self.spec
-        passable = arrays.kept(("cut-ins", i, ego_leaves), lambda: possible_cut_ins(
-            v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes, target_lane, self.ego_braking,
-            ego_leaves=ego_leaves, leaving=leaving))
-        cut_in = (passable[-1] if late else passable[0]) if passable else None
-        rule = "criterion_may_pass" if cut_in is not None else None
-        if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
-                and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0, arrays=arrays)):
-            cut_in, rule = (v.lane_index, 0), "may_abort"  # the change may still be aborted as the conflict closes in
-        for other, name in ((alternatives, "speed_flips"), (aborted, "abort_undone")):
-            if id(v) in other and (cut_in is None or other[id(v)][1] < cut_in[1]):
-                cut_in, rule = other[id(v)], name  # the earlier change is the one to fear
-        # (a decision at step 0 is certain only for a known driver: with driver bounds it may go either way)
-        undecided = 0 < switch or (self.bounds is not None and switch == 0)
-        if (cut_in is None and undecided and switch < spec.n_steps and tuple(target_lane) != tuple(v.lane_index)
-                and Geometry.route_of(v.lane_index) in ego_routes):
-            cut_in, rule = (v.lane_index, spec.n_steps), "may_stay"  # a decision still to come may go the other way
-        if cut_in is not None:
-            return (*cut_in, v.lane_index, rule)
-        second = possible_second_change(v, arrays, i, v.road.network, spec.dt, spec.n_steps, ego_i, ego_routes,
-                                        target_lane, switch, self.ego_braking, ego_leaves=ego_leaves,
-                                        leaving=leaving)
-        # In the branch the car heads for its first target lane from the start, then changes again.
-        return None if second is None else (*second, target_lane, "second_change")
-
-    def mobil_alternatives(self, neighbours, predicted, arrays, index_of, ego_i, ego_targets, network) -> dict:
-        """MOBIL decisions that another candidate's ego target speed would change.
-
-        highway-env's MOBIL weighs the ego's IDM acceleration as a follower, and
-        the ego's act() sets its new target speed before the others act. The
-        shared snapshot uses today's target speed; where a candidate's speed
-        flips a neighbour's decision, that decision becomes its cut-in branch.
-        """
-        current = arrays.target_speed[ego_i]
-        speeds = sorted({t[0] for t in ego_targets.values()} - {current})
-        dt, n_steps = self.spec.dt, self.spec.n_steps
-        swayed = [v for v in neighbours
-                  if v is not None and mobil_weighs(v, arrays, index_of[id(v)], ego_i, network, dt, n_steps)]
-        alternatives = {}
-        try:
-            for speed in speeds if swayed else []:
-                arrays.set_target_speed(ego_i, speed)
-                for v in swayed:
-                    if id(v) in alternatives:
-                        continue
-                    alt = predicted_target_lane(v, arrays, index_of[id(v)], network, dt, n_steps)
-                    if tuple(alt[0]) != tuple(predicted[id(v)][0]):
-                        alternatives[id(v)] = alt
-        finally:
-            arrays.set_target_speed(ego_i, current)
-        return alternatives
 
     def unmodelled_envelope(self, base, neighbours, lanes: set[int], lane_of: list[int]):
         """Reachable x-intervals and speed bounds of the vehicles on or beside the ego's lanes that are not modelled.

@@ -15,8 +15,8 @@ from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, G
                              second_change_columns, slot_size, split_rollouts)
 from shieldopt.predictor import Predictor, StateError, speed_index
 from shieldopt.recheck import simulate_plan
-from shieldopt.snapshot import (RoadArrays, along_lane, mobil_firings, possible_cut_ins, predicted_target_lane,
-                                reachable_from)
+from shieldopt.lane_changes import BRANCH_RULES, mobil_firings, possible_cut_ins, predicted_target_lane
+from shieldopt.snapshot import RoadArrays, along_lane, reachable_from
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -573,7 +573,6 @@ def test_a_turned_ego_near_the_merge_lane_end_is_not_held_to_its_box_against_the
 
 
 def test_each_branch_names_the_rule_that_made_it():
-    from shieldopt.predictor import BRANCH_RULES
     from shieldopt.shield import DRIVER_BOUNDS
     env = shieldopt.make_env("hard", seed=3, drivers="family")
     env.reset()
