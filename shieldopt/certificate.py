@@ -21,8 +21,9 @@ over the horizon against highway-env's own simulation.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 
 
 @dataclass
@@ -77,8 +78,31 @@ class Certificate:
     dead_end: dict | None = None  # {"cause", "detail", "object", "vehicle_error"} of a dead end
 
     def to_dict(self) -> dict:
-        d = asdict(self)
-        return _finite(d)
+        """dataclasses.asdict with inf and NaN mapped to None, built directly: asdict deep-copies
+        every value through its generic recursion, which took about 1 ms of a 4 ms decision."""
+        return _plain(self)
+
+
+def _plain(obj):
+    """`_finite(dataclasses.asdict(obj))` for a certificate's values, fast on the plain types.
+
+    Dispatch on the exact type: numbers, strings and None as they are (floats checked), lists
+    and dicts rebuilt, the two result dataclasses field by field; anything else (a numpy scalar,
+    a tuple) takes asdict's own route, a deep copy, then `_finite`.
+    """
+    kind = type(obj)
+    if kind is float:
+        return obj if math.isfinite(obj) else None
+    if kind in _AS_IS:
+        return obj
+    if kind is list:
+        return [_plain(v) for v in obj]
+    if kind is dict:
+        return {k: _plain(v) for k, v in obj.items()}
+    names = _FIELDS.get(kind)
+    if names is not None:
+        return {name: _plain(getattr(obj, name)) for name in names}
+    return _finite(copy.deepcopy(obj))
 
 
 def _finite(obj):
@@ -90,3 +114,8 @@ def _finite(obj):
     if isinstance(obj, list):
         return [_finite(v) for v in obj]
     return obj
+
+
+_AS_IS = (int, bool, str, type(None))
+# The dataclasses a certificate holds, with their field names in declaration order (asdict's).
+_FIELDS = {cls: tuple(f.name for f in fields(cls)) for cls in (Certificate, CandidateResult)}
