@@ -204,17 +204,19 @@ class Shield:
         gaps = pred.gaps
         # The ego's roll-out, so its stopping distance, is the same in every branch.
         stop_lead = stopping_distance(float(pred.terminal[0]), s.a_min, self.predictor.spec)[0]
-        slack, constrained = self.terminal_slack(pred, overlap, stop_lead)
+        # The terminal slack in plain floats, per object, merged over the branches (as in terminal_slack).
+        slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
         turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
         stops_unseen = turned and bool(self.stops_unseen(pred).any())
         for b in pred.branches:
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
-            b_slack, b_constrained = self.terminal_slack(b, b_overlap, stop_lead)
-            slack = np.where(constrained & b_constrained, np.minimum(slack, b_slack),
-                             np.where(b_constrained, b_slack, slack))
-            constrained = constrained | b_constrained
+            b_slack, b_constrained = self._terminal_slack(b, b_overlap, stop_lead)
+            # np.where(constrained & b_constrained, np.minimum(slack, b_slack), np.where(b_constrained, b_slack, slack)):
+            slack = [(_np_minimum(x, y) if c else y) if bc else x
+                     for x, y, c, bc in zip(slack, b_slack, constrained, b_constrained)]
+            constrained = [c or bc for c, bc in zip(constrained, b_constrained)]
             overlap = overlap | b_overlap
             stops_unseen = stops_unseen or (turned and bool(self.stops_unseen(b).any()))
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
@@ -231,7 +233,8 @@ class Shield:
         if not worst >= s.d_min:  # some step has a violation (or a NaN)
             violations = np.flatnonzero((masked < s.d_min).any(axis=0))
             first = int(violations[0]) + 1 if violations.size else None
-        terminal_ok = not stops_unseen and not (constrained & ~(slack >= -1e-6)).any()  # NaN fails
+        terminal_ok = not stops_unseen and not any(c and not x >= -1e-6 for x, c in zip(slack, constrained))  # NaN fails
+        slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
         return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps)
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float | None = None):
@@ -247,12 +250,17 @@ class Shield:
           A follower already behind on the ego's lane is IDM's business, as on any road.
         `stop_lead`, optional: D(v_e), if already worked out.
         """
+        if stop_lead is None:
+            stop_lead = stopping_distance(float(pred.terminal[0]), self.settings.a_min, self.predictor.spec)[0]
+        slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
+        return np.array(slack), np.array(constrained, dtype=bool)
+
+    def _terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float) -> tuple[list, list]:
+        """terminal_slack's (slack, constrained), as lists of plain floats and bools."""
         s = self.settings
         terminal = pred.terminal.tolist()
         v_e = terminal[0]
         stop_e = v_e ** 2 / (2 * -s.a_min)
-        if stop_lead is None:
-            stop_lead = stopping_distance(v_e, s.a_min, self.predictor.spec)[0]
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
@@ -266,7 +274,6 @@ class Shield:
             v_j2 = v_j * v_j
             slack.append(gap_t - (stop_lead - v_j2 / (2 * s.leader_braking)) if ahead
                          else gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))
-        slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
         return slack, constrained
 
     def stops_unseen(self, pred: Prediction) -> np.ndarray:
@@ -625,6 +632,13 @@ class Shield:
 
     def describe(self) -> dict:
         return {"kind": self.kind, **asdict(self.settings)}
+
+
+def _np_minimum(x: float, y: float) -> float:
+    """np.minimum on two floats: the smaller, x on a tie, NaN if either is NaN."""
+    if x <= y or x != x:
+        return x
+    return y
 
 
 def _half_extent_y(psi: float) -> float:
