@@ -1,6 +1,7 @@
 """Decision latency of the shields, per kind and horizon, side by side on the same states.
 
     python benchmarks/bench_shield.py [--states N] [--steps N] [--json] [--out FILE]
+    python benchmarks/bench_shield.py --reference DIR [--states N] [--chunk K] [--json] [--out FILE]
 
 States are sampled from hard-mode episodes of the random policy, two ways:
 run under the optimisation shield (T_n = 7), the states a shield meets in use,
@@ -13,6 +14,13 @@ when needed), also split by how far it had to go (`decision_path`), and the
 latency when all 5 candidates go through the QP; and, at
 T_n = 7, the cost of a shielded env step against an unshielded one on the same
 episodes.
+
+`--reference DIR` (another checkout, say a `git worktree` of an older commit) times
+the decisions of this checkout's code against DIR's instead: one process per
+checkout, each with its own shieldopt, samples the same states and decides on them
+in turns of K states per configuration, so that load on the machine falls on both
+alike. It reports each configuration's p50 and p99 in both, their ratio, and how
+many decisions took a different path (0 when both decide alike).
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -126,6 +136,81 @@ def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int) -> dict:
             "ratio_mean": float(np.mean(times["shielded"]) / np.mean(times["unshielded"]))}
 
 
+def serve(n_states: int, seed: int, configs) -> None:
+    """The --reference comparison's worker: decides on request, one JSON line in, one out.
+
+    Request: {"set", "config" (index), "start", "stop"}; answer: {"ms": [...], "dict_ms": [...], "paths": [...]},
+    dict_ms the decision and its certificate's to_dict() together, as ShieldWrapper makes both.
+    """
+    shields = [Shield(kind, h) for kind, h in configs]
+    sets = {name: sample_states(n_states, seed, shielded=name == "shielded") for name in ("shielded", "unshielded")}
+    for shield in shields:  # build the model and the QPs before timing anything
+        shield.certify_action(*sets["unshielded"][0])
+    print(json.dumps({"ready": True}), flush=True)
+    for line in sys.stdin:
+        req = json.loads(line)
+        shield, ms, dict_ms, paths = shields[req["config"]], [], [], []
+        for env, action in sets[req["set"]][req["start"]:req["stop"]]:
+            t0 = time.perf_counter()
+            decision = shield.certify_action(env, action)
+            t1 = time.perf_counter()
+            decision.certificate.to_dict()
+            t2 = time.perf_counter()
+            ms.append((t1 - t0) * 1e3)
+            dict_ms.append((t2 - t0) * 1e3)
+            paths.append(decision_path(decision.certificate))
+        print(json.dumps({"ms": ms, "dict_ms": dict_ms, "paths": paths}), flush=True)
+
+
+def compare_with(reference: Path, n_states: int, seed: int, chunk: int, configs) -> dict:
+    """Decision latency of this checkout's code and `reference`'s, interleaved (see the module's doc)."""
+    here = Path(__file__).resolve().parents[1]
+    procs = {}
+    for label, code in (("current", here), ("reference", reference)):
+        env = {**os.environ, "PYTHONPATH": str(code)}
+        procs[label] = subprocess.Popen([sys.executable, __file__, "--serve", "--states", str(n_states), "--seed",
+                                         str(seed)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        for proc in procs.values():
+            if not json.loads(proc.stdout.readline() or "{}").get("ready"):
+                raise RuntimeError("a --reference worker failed to start")
+        ms = {label: {} for label in procs}
+        dict_ms = {label: {} for label in procs}
+        paths = {label: {} for label in procs}
+        turn = 0
+        for name in ("shielded", "unshielded"):
+            for c, (kind, h) in enumerate(configs):
+                key = f"{name}_states/{kind}_T{h}"
+                for start in range(0, n_states, chunk):
+                    turn += 1
+                    for label in (("current", "reference") if turn % 2 else ("reference", "current")):
+                        proc = procs[label]
+                        proc.stdin.write(json.dumps({"set": name, "config": c, "start": start,
+                                                     "stop": start + chunk}) + "\n")
+                        proc.stdin.flush()
+                        answer = json.loads(proc.stdout.readline())
+                        ms[label].setdefault(key, []).extend(answer["ms"])
+                        dict_ms[label].setdefault(key, []).extend(answer["dict_ms"])
+                        paths[label].setdefault(key, []).extend(answer["paths"])
+    finally:
+        for proc in procs.values():
+            proc.stdin.close()
+            proc.wait(timeout=60)
+    out = {}
+    for key in ms["current"]:
+        row = {}
+        for label in procs:
+            row[f"{label}_ms_p50"] = float(np.median(ms[label][key]))
+            row[f"{label}_ms_p99"] = float(np.percentile(ms[label][key], 99))
+        row["ratio_p50"] = row["current_ms_p50"] / row["reference_ms_p50"]
+        row["ratio_mean"] = float(np.mean(ms["current"][key]) / np.mean(ms["reference"][key]))
+        # With the certificate's to_dict(), as the wrapper has it made at every step.
+        row["with_dict_ratio_p50"] = float(np.median(dict_ms["current"][key]) / np.median(dict_ms["reference"][key]))
+        row["paths_differ"] = sum(a != b for a, b in zip(paths["current"][key], paths["reference"][key]))
+        out[key] = row
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--states", type=int, default=200, help="sampled states")
@@ -133,8 +218,33 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--out", type=Path, help="also write the JSON here")
+    parser.add_argument("--reference", type=Path, help="another checkout to compare the decision latency with")
+    parser.add_argument("--chunk", type=int, default=10, help="states per turn in a --reference comparison")
+    parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)  # a --reference worker
     args = parser.parse_args(argv)
     configs = [(kind, h) for kind in ("heuristic", "optimisation") for h in (3, 7, 9)]
+    if args.serve:
+        serve(args.states, args.seed, configs)
+        return 0
+    if args.reference is not None:
+        if not (args.reference / "shieldopt" / "__init__.py").exists() or args.chunk < 1:
+            parser.error(f"--reference {args.reference} is not a checkout of this project, or --chunk < 1")
+        reference = args.reference.resolve()
+        result = {"states": args.states, "seed": args.seed, "chunk": args.chunk,
+                  "reference": {"path": str(reference), "commit": subprocess.run(
+                      ["git", "-C", str(reference), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()},
+                  "latency": compare_with(reference, args.states, args.seed, args.chunk, configs),
+                  "provenance": provenance()}
+        if args.out:
+            atomic_write_json(args.out, result)
+        if args.json:
+            print(json.dumps(result, indent=2))
+        else:
+            for key, r in result["latency"].items():
+                print(f"{key:>35}: p50 {r['current_ms_p50']:.2f} ms against {r['reference_ms_p50']:.2f} "
+                      f"({r['ratio_p50']:.2f}x), mean {r['ratio_mean']:.2f}x, with to_dict() {r['with_dict_ratio_p50']:.2f}x "
+                      f"(p50); paths differ in {r['paths_differ']}")
+        return 0
     for kind, h in configs:  # build the CasADi functions before timing anything
         Shield(kind, h).certify_action(*sample_states(1, args.seed)[0])
     sets = {name: sample_states(args.states, args.seed, shielded=name == "shielded") for name in ("shielded", "unshielded")}

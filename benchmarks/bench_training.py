@@ -1,6 +1,6 @@
 """Training throughput: env steps per second of whole training runs, today's defaults against a baseline.
 
-    python benchmarks/bench_training.py [--steps N] [--repeats R] [--baseline REF] [--json] [--out FILE]
+    python benchmarks/bench_training.py [--steps N] [--repeats R] [--baseline REF] [--reference DIR] [--json] [--out FILE]
 
 Every configuration trains on hard mode under the optimisation shield at
 T_n = 7 (the headline Safe SACD setting) for N env steps, each in a fresh
@@ -22,6 +22,11 @@ on a shared machine it is the steadier of the two.
                                 to training episodes (10 every 50)
 
 The runs without "eval" in their name evaluate only once, at the end (one episode).
+
+`--reference DIR` (another checkout, say a `git worktree` of an older commit) also
+runs every chosen configuration on DIR's code, shieldopt and agents/ both (a baseline
+configuration: the baseline's agents/ on DIR's shieldopt), as `NAME@reference`, in the
+same rotation, and reports each configuration's rate and CPU per step against it.
 """
 
 from __future__ import annotations
@@ -89,11 +94,18 @@ def export_baseline(ref: str, into: Path) -> Path:
     return into
 
 
-def run_one(name: str, steps: int, baseline_dir: Path) -> dict:
+REFERENCE = "@reference"  # suffix of the runs on the --reference checkout
+
+
+def run_one(name: str, steps: int, baseline_dir: Path, reference: Path | None = None) -> dict:
+    """One run of configuration `name`; a name ending in REFERENCE runs on the `reference` checkout's code."""
+    code = ROOT
+    if name.endswith(REFERENCE):
+        name, code = name[:-len(REFERENCE)], reference
     where, fields, extra = CONFIGS[name]
     with tempfile.TemporaryDirectory() as out:
         spec = {**COMMON, **fields, **extra, "steps": steps, "out": out, "start_steps": min(256, steps // 4)}
-        path = [str(baseline_dir if where == "baseline" else ROOT), str(ROOT)]
+        path = [str(baseline_dir if where == "baseline" else code), str(code)]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(path)}
         driver = Path(out) / "driver.py"
         driver.write_text(DRIVER)
@@ -106,18 +118,29 @@ def run_one(name: str, steps: int, baseline_dir: Path) -> dict:
             "cpu_ms_per_step": 1000 * result["cpu_seconds"] / result["steps"]}
 
 
+def _commit(checkout: Path) -> str | None:
+    proc = subprocess.run(["git", "-C", str(checkout), "rev-parse", "HEAD"], capture_output=True, text=True)
+    return proc.stdout.strip() or None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--baseline", default=BASELINE_REF, help="git ref of the baseline's agents/")
     parser.add_argument("--only", nargs="+", choices=list(CONFIGS), help="a subset of the configurations")
+    parser.add_argument("--reference", type=Path, help="another checkout to run every configuration on as well")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     if args.steps < 8 or args.repeats < 1:
         parser.error("--steps must be at least 8 and --repeats positive")
     names = args.only or list(CONFIGS)
+    if args.reference is not None:
+        if not (args.reference / "shieldopt" / "__init__.py").exists():
+            parser.error(f"--reference {args.reference} is not a checkout of this project")
+        args.reference = args.reference.resolve()
+        names = [m for n in names for m in (n, n + REFERENCE)]  # each beside its reference run
     runs: dict[str, list[dict]] = {n: [] for n in names}
     tmp = Path(tempfile.mkdtemp(prefix="bench_training_"))
     try:
@@ -128,7 +151,7 @@ def main(argv=None) -> int:
         for r in range(args.repeats):
             for name in names[r % len(names):] + names[:r % len(names)]:
                 t0 = time.perf_counter()
-                runs[name].append(run_one(name, args.steps, baseline_dir))
+                runs[name].append(run_one(name, args.steps, baseline_dir, args.reference))
                 print(f"{name}: {runs[name][-1]['steps_per_s']:.1f} steps/s ({time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr, flush=True)
     finally:
@@ -152,6 +175,12 @@ def main(argv=None) -> int:
                     "extra_cpu_ms_per_step": cpu[name] - cpu["sacd"],
                     "wait_s_per_evaluation": float(np.median([r["eval_wait_s"] / max(1, r["periodic_evaluations"])
                                                               for r in runs[name]]))}
+    if args.reference is not None:
+        result["reference"] = {"path": str(args.reference), "commit": _commit(args.reference)}
+        for n in rate:
+            if not n.endswith(REFERENCE):
+                result[f"{n}_vs_reference"] = {"steps_per_s_ratio": rate[n] / rate[n + REFERENCE],
+                                               "cpu_ms_per_step_ratio": cpu[n] / cpu[n + REFERENCE]}
     result["provenance"] = provenance()
     if args.out:
         atomic_write_json(args.out, result)
@@ -159,7 +188,12 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=2))
     else:
         for n, v in rate.items():
-            print(f"{n:>17}: {v:.1f} steps/s, {cpu[n]:.1f} CPU ms per step")
+            print(f"{n:>27}: {v:.1f} steps/s, {cpu[n]:.1f} CPU ms per step")
+        for n in rate:
+            if f"{n}_vs_reference" in result:
+                r = result[f"{n}_vs_reference"]
+                print(f"{n:>27}: {r['steps_per_s_ratio']:.2f}x the reference's steps/s, "
+                      f"{r['cpu_ms_per_step_ratio']:.2f}x its CPU per step")
     return 0
 
 

@@ -40,6 +40,17 @@ def test_bench_shield_prints_json():
     assert result["step_cost_T7"]["optimisation"]["ratio_p50"] > 0
 
 
+def test_bench_shield_compares_with_a_reference_checkout():
+    # This checkout against itself: every configuration, and the same decisions in both.
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_shield.py"), "--reference", str(ROOT),
+                          "--states", "4", "--chunk", "3", "--json"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    assert len(result["latency"]) == 12 and result["reference"]["path"] == str(ROOT.resolve())
+    for r in result["latency"].values():
+        assert r["current_ms_p50"] > 0 and r["reference_ms_p50"] > 0 and r["ratio_p50"] > 0
+        assert r["with_dict_ratio_p50"] > 0 and r["paths_differ"] == 0
+
+
 def test_bench_model_prints_json():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_model.py"), "--states", "4", "--json"],
                          capture_output=True, text=True, check=True)

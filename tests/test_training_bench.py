@@ -26,3 +26,19 @@ def test_a_bad_baseline_ref_is_a_one_line_error():
     out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--baseline", "no-such-ref",
                           "--steps", "16", "--only", "sacd"], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2 and "no-such-ref" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_bench_training_runs_each_configuration_beside_a_reference_checkout():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--steps", "16",
+                          "--only", "sacd", "--reference", str(ROOT), "--json"],
+                         capture_output=True, text=True, check=True, cwd=ROOT)
+    result = json.loads(out.stdout)
+    assert set(result["steps_per_s"]) == {"sacd", "sacd@reference"}
+    assert result["sacd_vs_reference"]["steps_per_s_ratio"] > 0 and result["reference"]["commit"]
+
+
+def test_a_reference_that_is_no_checkout_is_a_one_line_error(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_training.py"), "--reference", str(tmp_path),
+                          "--steps", "16", "--only", "sacd"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2 and "--reference" in out.stderr and "Traceback" not in out.stderr
