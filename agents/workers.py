@@ -51,6 +51,19 @@ class EnvSpec:
             env = ShieldWrapper(env, Shield(self.shield, self.horizon))
         return env
 
+    def prepare(self) -> None:
+        """Build here what every env of this spec shares: the shield's model, compiled and kept per
+        process (`shieldopt.model.functions`, about a second of CPU). Workers forked afterwards,
+        and envs built here later (the final evaluation), start without building it again."""
+        if self.shield == "none":
+            return
+        env = self.make()
+        try:
+            env.reset(seed=0)  # a road to bind the model to; the env is thrown away
+            env.shield.predictor.bind(env)
+        finally:
+            env.close()
+
 
 class SeededEpisodes(gymnasium.Wrapper):
     """Resets every episode with the next seed of worker `worker`'s share of a seed stream."""
@@ -170,6 +183,9 @@ class WorkerError(RuntimeError):
     """A worker process failed; the message holds its last line."""
 
 
+_FORKS = sys.platform == "linux"  # processes that do not use torch are forked (_Process)
+
+
 class _Process:
     """An object built and called in a started process; `call_async` then `result` overlaps work.
 
@@ -178,7 +194,7 @@ class _Process:
     """
 
     def __init__(self, build: Callable[[], Any], uses_torch: bool = False) -> None:
-        method = "fork" if sys.platform == "linux" and not uses_torch else "spawn"
+        method = "fork" if _FORKS and not uses_torch else "spawn"
         ctx = mp.get_context(method)
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_serve, args=(child, build, uses_torch, os.getpid()), daemon=True)
@@ -262,6 +278,8 @@ class EnvWorkers:
                              f"resume with --workers {len(episodes)}")
         self.n, self.processes = n, processes
         builds = [_Builder(spec, seed, w, n, episodes[w]) for w in range(n)]
+        if processes and _FORKS:
+            spec.prepare()  # once here rather than once in every forked worker
         self.workers = [_Process(b) for b in builds] if processes else [b() for b in builds]
         self._actions: list[int] = []
 
