@@ -2,6 +2,7 @@
 
     python benchmarks/bench_shield.py [--states N] [--steps N] [--json] [--out FILE]
     python benchmarks/bench_shield.py --reference DIR [--states N] [--chunk K] [--json] [--out FILE]
+    (both: [--kinds heuristic,optimisation] [--horizons 3,7,9] [--drivers family|nominal])
 
 States are sampled from hard-mode episodes of the random policy, two ways:
 run under the optimisation shield (T_n = 7), the states a shield meets in use,
@@ -32,6 +33,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -39,15 +41,23 @@ import numpy as np
 import shieldopt
 from shieldopt.io import atomic_write_json
 from shieldopt.provenance import provenance
-from shieldopt.shield import ACTIONS, Shield
+from shieldopt.shield import ACTIONS, Shield, ShieldSettings
 from shieldopt.wrapper import ShieldWrapper
 
 
+def shield_of(kind: str, horizon: int, drivers: str | None = None) -> Shield:
+    """A shield with its `drivers` setting (None: the checkout's default; a checkout older than the
+    setting has only its nominal drivers)."""
+    has_drivers = any(f.name == "drivers" for f in fields(ShieldSettings))
+    return Shield(kind, horizon, **({"drivers": drivers} if drivers and has_drivers else {}))
+
+
 def sample_states(n: int, seed: int, shielded: bool = False) -> list[tuple]:
-    """n (env copy, random action) pairs from hard-mode episodes, run with or without the shield."""
+    """n (env copy, random action) pairs from hard-mode episodes, run with or without the shield (the
+    optimisation shield with nominal drivers, in every checkout, so that all decide the same states)."""
     env = shieldopt.make_env("hard", seed=seed)
     if shielded:
-        env = ShieldWrapper(env, Shield("optimisation", 7))
+        env = ShieldWrapper(env, shield_of("optimisation", 7, "nominal"))
     rng = np.random.default_rng(seed)
     env.reset()
     states = []
@@ -75,8 +85,8 @@ def decision_path(cert) -> str:
     return "nominal" if cert.candidates[0].status in ("nominal", "heuristic") else "proposed_corrected"
 
 
-def bench_decisions(states, configs) -> dict:
-    shields = {c: Shield(c[0], c[1]) for c in configs}
+def bench_decisions(states, configs, drivers: str | None = None) -> dict:
+    shields = {c: shield_of(c[0], c[1], drivers) for c in configs}
     decide = {c: [] for c in configs}
     paths = {c: [] for c in configs}
     full = {c: [] for c in configs if c[0] == "optimisation"}
@@ -109,14 +119,14 @@ def bench_decisions(states, configs) -> dict:
     return out
 
 
-def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int) -> dict:
+def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int, drivers: str | None = None) -> dict:
     """Wall time of an env step with and without the shield, the two envs stepped in lockstep.
 
     Same seeds and the same random actions; which env steps first alternates, so
     load on the machine falls on both alike.
     """
     envs = {"unshielded": shieldopt.make_env("hard", seed=seed),
-            "shielded": ShieldWrapper(shieldopt.make_env("hard", seed=seed), Shield(kind, horizon))}
+            "shielded": ShieldWrapper(shieldopt.make_env("hard", seed=seed), shield_of(kind, horizon, drivers))}
     times = {label: [] for label in envs}
     for env in envs.values():
         env.reset()
@@ -136,13 +146,13 @@ def bench_step_cost(n_steps: int, seed: int, kind: str, horizon: int) -> dict:
             "ratio_mean": float(np.mean(times["shielded"]) / np.mean(times["unshielded"]))}
 
 
-def serve(n_states: int, seed: int, configs) -> None:
+def serve(n_states: int, seed: int, configs, drivers: str | None = None) -> None:
     """The --reference comparison's worker: decides on request, one JSON line in, one out.
 
     Request: {"set", "config" (index), "start", "stop"}; answer: {"ms": [...], "dict_ms": [...], "paths": [...]},
     dict_ms the decision and its certificate's to_dict() together, as ShieldWrapper makes both.
     """
-    shields = [Shield(kind, h) for kind, h in configs]
+    shields = [shield_of(kind, h, drivers) for kind, h in configs]
     sets = {name: sample_states(n_states, seed, shielded=name == "shielded") for name in ("shielded", "unshielded")}
     for shield in shields:  # build the model and the QPs before timing anything
         shield.certify_action(*sets["unshielded"][0])
@@ -162,14 +172,17 @@ def serve(n_states: int, seed: int, configs) -> None:
         print(json.dumps({"ms": ms, "dict_ms": dict_ms, "paths": paths}), flush=True)
 
 
-def compare_with(reference: Path, n_states: int, seed: int, chunk: int, configs) -> dict:
+def compare_with(reference: Path, n_states: int, seed: int, chunk: int, configs, drivers: str | None = None) -> dict:
     """Decision latency of this checkout's code and `reference`'s, interleaved (see the module's doc)."""
     here = Path(__file__).resolve().parents[1]
     procs = {}
     for label, code in (("current", here), ("reference", reference)):
         env = {**os.environ, "PYTHONPATH": str(code)}
+        mine = ["--drivers", drivers] if drivers and label == "current" else []  # the reference keeps its default
         procs[label] = subprocess.Popen([sys.executable, __file__, "--serve", "--states", str(n_states), "--seed",
-                                         str(seed)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+                                         str(seed), "--kinds", ",".join(sorted({k for k, _ in configs})),
+                                         "--horizons", ",".join(str(h) for h in sorted({h for _, h in configs})),
+                                         *mine], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
     try:
         for proc in procs.values():
             if not json.loads(proc.stdout.readline() or "{}").get("ready"):
@@ -220,20 +233,29 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, help="also write the JSON here")
     parser.add_argument("--reference", type=Path, help="another checkout to compare the decision latency with")
     parser.add_argument("--chunk", type=int, default=10, help="states per turn in a --reference comparison")
+    parser.add_argument("--kinds", default="heuristic,optimisation", help="shield kinds, comma-separated")
+    parser.add_argument("--horizons", default="3,7,9", help="T_n values, comma-separated")
+    parser.add_argument("--drivers", choices=("family", "nominal"),
+                        help="this checkout's shield setting `drivers` (default: its default)")
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)  # a --reference worker
     args = parser.parse_args(argv)
-    configs = [(kind, h) for kind in ("heuristic", "optimisation") for h in (3, 7, 9)]
+    try:
+        configs = [(kind, int(h)) for kind in args.kinds.split(",") for h in args.horizons.split(",")]
+    except ValueError:
+        parser.error(f"--horizons must be integers, got {args.horizons!r}")
+    if any(kind not in ("heuristic", "optimisation") for kind, _ in configs):
+        parser.error(f"--kinds: heuristic and/or optimisation, got {args.kinds!r}")
     if args.serve:
-        serve(args.states, args.seed, configs)
+        serve(args.states, args.seed, configs, args.drivers)
         return 0
     if args.reference is not None:
         if not (args.reference / "shieldopt" / "__init__.py").exists() or args.chunk < 1:
             parser.error(f"--reference {args.reference} is not a checkout of this project, or --chunk < 1")
         reference = args.reference.resolve()
-        result = {"states": args.states, "seed": args.seed, "chunk": args.chunk,
+        result = {"states": args.states, "seed": args.seed, "chunk": args.chunk, "drivers": args.drivers,
                   "reference": {"path": str(reference), "commit": subprocess.run(
                       ["git", "-C", str(reference), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()},
-                  "latency": compare_with(reference, args.states, args.seed, args.chunk, configs),
+                  "latency": compare_with(reference, args.states, args.seed, args.chunk, configs, args.drivers),
                   "provenance": provenance()}
         if args.out:
             atomic_write_json(args.out, result)
@@ -246,12 +268,14 @@ def main(argv=None) -> int:
                       f"(p50); paths differ in {r['paths_differ']}")
         return 0
     for kind, h in configs:  # build the CasADi functions before timing anything
-        Shield(kind, h).certify_action(*sample_states(1, args.seed)[0])
+        shield_of(kind, h, args.drivers).certify_action(*sample_states(1, args.seed)[0])
     sets = {name: sample_states(args.states, args.seed, shielded=name == "shielded") for name in ("shielded", "unshielded")}
     result = {
         "states": args.states, "neighbours": 5, "candidates": 5,
-        "latency": {f"{name}_states": bench_decisions(states, configs) for name, states in sets.items()},
-        "step_cost_T7": {kind: bench_step_cost(args.steps, args.seed, kind, 7) for kind in ("heuristic", "optimisation")},
+        "drivers": args.drivers,
+        "latency": {f"{name}_states": bench_decisions(states, configs, args.drivers) for name, states in sets.items()},
+        "step_cost_T7": {kind: bench_step_cost(args.steps, args.seed, kind, 7, args.drivers)
+                         for kind in sorted({k for k, _ in configs})},
         "provenance": provenance(),
     }
     if args.out:

@@ -79,6 +79,9 @@ class Certificate:
     backup: CandidateResult | None = None  # the remembered plan re-verified, when no candidate was certified
     dead_end: dict | None = None  # {"cause", "detail", "object", "vehicle_error"} of a dead end
     drivers: str = "nominal"  # whom the claim holds for (ShieldSettings.drivers; the box: Shield.describe())
+    # What the executed action's roll-out was checked on besides its main branch: the worlds, and each
+    # cut-in branch's lane changes with the rule that made them (Snapshot.branch_record). None without a snapshot.
+    branches: dict | None = None
 
     def to_dict(self) -> dict:
         """dataclasses.asdict with inf and NaN mapped to None, built directly: asdict deep-copies

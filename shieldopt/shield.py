@@ -198,7 +198,7 @@ class Shield:
             return self._fallback_without_prediction(env, step, proposed, str(exc), start)
         if self.kind == "heuristic":
             chosen, candidates = self._heuristic(snap, proposed, order)
-            return self._decide(step, snap.digest, proposed, chosen, candidates, start)
+            return self._decide(step, snap, proposed, chosen, candidates, start)
         self._rollouts = {}
         chosen, candidates = self._optimisation(snap, proposed, order)
         if not chosen.certified:
@@ -206,7 +206,7 @@ class Shield:
         rollout = self._rollouts.get(chosen.action if chosen.same_as is None else chosen.same_as)
         self._plan = Plan.starting(env, chosen.action, chosen.correction, self.settings.a_min, step, 0,
                                    snap.neighbours, rollout)
-        return self._decide(step, snap.digest, proposed, chosen, candidates, start, plan=self._plan)
+        return self._decide(step, snap, proposed, chosen, candidates, start, plan=self._plan)
 
     # ------------------------------------------------------------ assessment
     def assess(self, pred: Prediction) -> _Assessment:
@@ -508,7 +508,7 @@ class Shield:
                 results[c] = made[r.same_as].copied_for(r.action)
 
     # --------------------------------------------------------------- decision
-    def _decide(self, step, digest, proposed, chosen: CandidateResult, candidates, start, outcome=None,
+    def _decide(self, step, snap, proposed, chosen: CandidateResult, candidates, start, outcome=None,
                 plan: Plan | None = None, backup: CandidateResult | None = None, dead_end: dict | None = None,
                 reason: str | None = None) -> Decision:
         s = self.settings
@@ -522,14 +522,15 @@ class Shield:
             braking, correction = None, 0.0  # the paper's shield substitutes actions only
             reason = "" if certified else "no candidate keeps every predicted gap above d_min"
         cert = Certificate(
-            step=step, state_digest=digest, shield=self.kind, horizon=s.horizon, d_min=s.d_min,
+            step=step, state_digest=snap.digest, shield=self.kind, horizon=s.horizon, d_min=s.d_min,
             proposed=proposed, executed=chosen.action,
             intervened=chosen.action != proposed or braking is not None or abs(correction) > 1e-9,
             certified=certified, margin=chosen.margin if certified else None,
             correction=list(chosen.correction) if runs else [0.0] * s.horizon, braking=braking,
             candidates=candidates, solve_ms=(time.perf_counter() - start) * 1e3, reason=reason,
             outcome=outcome or ("certified" if certified else "uncertified"),
-            plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end, drivers=s.drivers)
+            plan=plan.to_dict() if plan is not None else None, backup=backup, dead_end=dead_end, drivers=s.drivers,
+            branches=snap.branch_record(chosen.action))
         return Decision(chosen.action, correction, braking, cert)
 
     # ------------------------------------------------------------ the backup
@@ -540,7 +541,7 @@ class Shield:
         plan = self._plan
         shift = plan.steps_since(env, spec.steps_per_action) if plan is not None else None
         if shift is None:  # nothing to fall back on: the episode's first decision, or another road
-            return self._decide(step, snap.digest, proposed, fallback, candidates, start,
+            return self._decide(step, snap, proposed, fallback, candidates, start,
                                 reason="no candidate is certified and no plan is remembered; braking at a_min")
         u = plan.corrections_after(shift, float(snap.z0[3]), snap.ego_targets[IDLE][0], spec)
         (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
@@ -553,13 +554,13 @@ class Shield:
         # The shifted plan is remembered either way: re-verified at every use, it costs nothing to keep.
         self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours, pred)
         if backup.certified:
-            return self._decide(step, snap.digest, proposed, backup, candidates, start, outcome="backup",
+            return self._decide(step, snap, proposed, backup, candidates, start, outcome="backup",
                                 plan=self._plan, backup=backup)
         # A dead end: the plan is still executed, uncertified. It is what the last certificate's
         # continuation argument rests on, where a switch to another action braking at a_min (the
         # fallback without a plan) is a move that nothing predicted.
         cause = self._dead_end_cause(env, snap, plan, shift, pred, check)
-        return self._decide(step, snap.digest, proposed, backup, candidates, start, outcome="dead_end", plan=self._plan,
+        return self._decide(step, snap, proposed, backup, candidates, start, outcome="dead_end", plan=self._plan,
                             backup=backup, dead_end=cause,
                             reason="no candidate is certified, nor the remembered plan; the plan runs uncertified")
 

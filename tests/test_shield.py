@@ -452,3 +452,19 @@ def test_an_episode_that_stood_at_the_merge_lane_end_now_merges():
     assert terminated and not info["crashed"]
     assert env.unwrapped.vehicle.lane_index not in scenario.RAMP_LANES
     env.close()
+
+
+def test_a_certificate_names_whom_it_holds_for_and_what_it_was_checked_on():
+    from shieldopt.lane_changes import BRANCH_RULES
+    env = shieldopt.make_env("hard", seed=3, drivers="family")
+    env.reset()
+    family, nominal = Shield("optimisation"), Shield("optimisation", drivers="nominal")
+    cert = family.certify_action(env, 1).certificate.to_dict()
+    assert cert["drivers"] == "family" and cert["branches"]["worlds"] == ["lower", "upper"]
+    assert all(c["rule"] in BRANCH_RULES for v in cert["branches"]["cut_ins"] for c in v["changes"])
+    assert family.describe()["driver_bounds"]["time_wanted"] == [0.5, 2.0]
+    other = nominal.certify_action(env, 1).certificate.to_dict()
+    assert other["drivers"] == "nominal" and other["branches"]["worlds"] == ["nominal"]
+    assert nominal.describe()["driver_bounds"] is None
+    with pytest.raises(ValueError, match="drivers"):
+        Shield("optimisation", drivers="aggressive")
