@@ -1,6 +1,6 @@
 """Training entry point.
 
-    python -m agents.train --algo sacd --shield none|heuristic|optimisation --horizon 7
+    python -m agents.train --algo sacd --shield none|heuristic|optimisation --horizon 7 [--bounds family|nominal]
                            --mode easy|medium|hard --steps N --seed S --out DIR
                            [--workers 2] [--paper-settings] [--init-from CKPT] [--resume]
                            [--eval-every-episodes 50 | --eval-every-steps N]
@@ -41,6 +41,7 @@ import torch
 import shieldopt
 from shieldopt import seeds as seed_streams
 from shieldopt.io import atomic_write_json, atomic_write_text
+from shieldopt.scenario import BOUND_KINDS
 
 from agents import checkpoint
 from agents.acktr import ACKTR, ACKTRConfig
@@ -60,6 +61,7 @@ class TrainConfig:
     algo: str = "sacd"
     shield: str = "optimisation"  # shield during training and evaluation
     horizon: int = 7  # T_n of the shield
+    bounds: str = "family"  # the shield's `drivers` setting: the driver family's box, or the nominal driver
     mode: str = "easy"
     steps: int = 100_000  # env steps, all workers together
     seed: int = 0
@@ -79,6 +81,8 @@ class TrainConfig:
             raise ValueError(f"algo {self.algo!r} is not implemented yet; available: {list(ALGOS)}")
         if self.shield not in SHIELDS:
             raise ValueError(f"unknown shield {self.shield!r}; expected one of {list(SHIELDS)}")
+        if self.bounds not in BOUND_KINDS:
+            raise ValueError(f"unknown --bounds {self.bounds!r}; expected one of {list(BOUND_KINDS)}")
         if self.mode not in shieldopt.MODES:
             raise ValueError(f"unknown mode {self.mode!r}; expected one of {sorted(shieldopt.MODES)}")
         for name in ("horizon", "steps", "eval_every_episodes", "eval_episodes", "checkpoint_every", "workers"):
@@ -100,7 +104,7 @@ class TrainConfig:
 
     @property
     def spec(self) -> EnvSpec:
-        return EnvSpec(self.mode, self.shield, self.horizon)
+        return EnvSpec(self.mode, self.shield, self.horizon, self.bounds)
 
     def eval_seeds(self) -> list[int]:
         """The fixed evaluation episodes: the same for every run, so that curves compare."""
@@ -490,6 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", default="sacd", help="sacd | ppo | a2c | acktr")
     p.add_argument("--shield", default="optimisation", help="none | heuristic | optimisation")
     p.add_argument("--horizon", type=int, default=7, help="shield horizon T_n")
+    p.add_argument("--bounds", default="family", help="whom the shield's certificates hold for: family | nominal")
     p.add_argument("--mode", default="easy", help="easy | medium | hard")
     p.add_argument("--steps", type=int, default=100_000, help="env steps")
     p.add_argument("--seed", type=int, default=0)
@@ -525,7 +530,7 @@ def sacd_config(args: argparse.Namespace) -> SACDConfig:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        cfg = TrainConfig(algo=args.algo, shield=args.shield, horizon=args.horizon, mode=args.mode,
+        cfg = TrainConfig(algo=args.algo, shield=args.shield, horizon=args.horizon, bounds=args.bounds, mode=args.mode,
                           steps=args.steps, seed=args.seed, out=args.out, init_from=args.init_from,
                           eval_every_episodes=args.eval_every_episodes, eval_every_steps=args.eval_every_steps,
                           eval_episodes=args.eval_episodes,

@@ -40,6 +40,7 @@ class EnvSpec:
     mode: str
     shield: str = "none"  # none | heuristic | optimisation
     horizon: int = 7
+    bounds: str = "family"  # the shield's `drivers` setting: whom its certificates hold for
 
     def make(self) -> gymnasium.Env:
         import shieldopt
@@ -48,7 +49,7 @@ class EnvSpec:
 
         env = shieldopt.make_env(self.mode)
         if self.shield != "none":
-            env = ShieldWrapper(env, Shield(self.shield, self.horizon))
+            env = ShieldWrapper(env, Shield(self.shield, self.horizon, drivers=self.bounds))
         return env
 
     def prepare(self) -> None:
