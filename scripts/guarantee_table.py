@@ -30,12 +30,14 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=Path("results/shield/guarantee.md"))
     args = parser.parse_args(argv)
     summaries = [json.loads(p.read_text()) for p in args.dir.glob("*/*/summary.json")]
-    summaries.sort(key=lambda s: (s.get("drivers", "nominal"), s["policy"], s["shield"] != "optimisation",
+    order = ["hard", "medium", "easy"]
+    summaries.sort(key=lambda s: (order.index(next(iter(s["modes"]))), s.get("drivers", "nominal"), s["policy"],
+                                  s["shield"] != "optimisation",
                                   s["shield"], s.get("bounds", "nominal")))
     if not summaries:
         print(f"no summary.json under {args.dir}", file=sys.stderr)
         return 2
-    lines = ["# The certificate as a guarantee: T_n = 7, hard mode",
+    lines = ["# The certificate as a guarantee: T_n = 7",
              "",
              "The shield's bounds say whom its certificates hold for: `family`, every driver in SPEC §6.3's "
              "box (the default since issue 17), or `nominal`, highway-env's default driver (the shield "

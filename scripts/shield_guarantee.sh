@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Issue 17's table: a shield in hard mode under the benign and the adversarial policies, every certificate
+# Issue 17's table: a shield (by default in hard mode) under the benign and the adversarial policies, every certificate
 # re-checked, for nominal drivers and for the driver family (SPEC §6.3).
 # Writes results/shield/guarantee/SHIELD-BOUNDS/DRIVERS_POLICY/summary.json (no shield: none/...); the
 # table: scripts/guarantee_table.py. Narrow the run with EPISODES (default 100), SEED (default 13, verify's
 # stream), SHIELDS (default optimisation; also heuristic, none), BOUNDS (whom the shield's certificates
-# hold for, default family; also nominal, highway-env's driver), DRIVERS (default nominal family) and POLICIES.
+# hold for, default family; also nominal, highway-env's driver), DRIVERS (default nominal family), POLICIES
+# and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 for shield in ${SHIELDS:-optimisation}; do
@@ -13,12 +14,14 @@ for shield in ${SHIELDS:-optimisation}; do
     [ "$shield" = none ] && label=none
     for drivers in ${DRIVERS:-nominal family}; do
       for policy in ${POLICIES:-idle rule random faster safe-sacd}; do
+        mode="${MODE:-hard}"
         out="results/shield/guarantee/${label}/${drivers}_${policy}"
-        "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode hard --episodes "${EPISODES:-100}" \
+        [ "$mode" = hard ] || out="${out}_${mode}"
+        "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode "$mode" --episodes "${EPISODES:-100}" \
           --seed "${SEED:-13}" --policy "$policy" --shield "$shield" --bounds "$bounds" --drivers "$drivers" \
           --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
         rm -f "$out/certificates.jsonl"  # ~10 MB a run; the command remakes it
-        echo "done ${label} ${drivers} ${policy}"
+        echo "done ${label} ${drivers} ${policy} ${mode}"
       done
     done
   done
