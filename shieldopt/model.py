@@ -42,7 +42,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from shieldopt import physics, scenario
 from shieldopt.compiled import compile_functions
-from shieldopt.physics import NOT_ZERO, OWN_STANDSTILL, DriverBounds
+from shieldopt.physics import OWN_STANDSTILL, DriverBounds
 
 # highway-env's controller and IDM constants, read from the installed classes.
 KP_A = ControlledVehicle.KP_A
@@ -68,8 +68,9 @@ UPPER, LOWER, RAMP = 0, 1, 2
 # Parameters of each neighbour, in this order.
 # `first_route`: the route the car is on at the start, when a branch's first change is already
 # under way (a second change: origin_route is the lane the first one leads to); else origin_route.
-# `upper`: with driver bounds (ModelSpec.bounds), 1 where this roll-out takes the car's IDM at
-# its upper bound over the box, 0 at its lower bound (`driver_idm`); unused without bounds.
+# `upper`: with driver bounds (ModelSpec.bounds), 1 in the upper world's roll-outs, where every car's
+# IDM is at its upper bound over the box, 0 in the lower world's (`driver_idm`); each world has its
+# own compiled roll-out, and the predictor sends each column to its world's. Unused without bounds.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
                     "present", "crashed", "origin_standstill", "first_route", "first_standstill", "upper")
 EGO_PARAMS = ("target_speed", "target_route")
@@ -353,22 +354,22 @@ def _idm(me, v0, leader_d, leader_v_along, has_leader, standstill=IDM_DISTANCE_W
     return physics.idm(physics.SYMBOLIC, me[3], v0, leader_d, leader_v_along, has_leader, standstill)
 
 
-def driver_idm(spec: "ModelSpec", g: Geometry, upper):
+def driver_idm(spec: "ModelSpec", g: Geometry, upper: bool):
     """The neighbours' IDM: (me, v0, d, v_front, has_leader, standstill) -> acceleration.
 
     Without driver bounds, highway-env's nominal driver. With `spec.bounds`, the lower bound of IDM
-    over every driver in the box where `upper` is 0, the upper bound where it is 1 (then v0 is the
-    box's, and a standstill of OWN_STANDSTILL the box's range). With every vehicle on its lower
-    bound, the roll-out bounds every driver's position and speed from below (IDM's acceleration
-    rises with its leader's position and speed); with every one on its upper bound, from above.
+    over every driver in the box, or with `upper` its upper bound (then v0 is the box's, and a
+    standstill of OWN_STANDSTILL the box's range). With every vehicle on its lower bound, the
+    roll-out bounds every driver's position and speed from below (IDM's acceleration rises with
+    its leader's position and speed); with every one on its upper bound, from above.
     """
     if spec.bounds is None:
         return _idm
+    side = 1 if upper else 0  # only that bound is built: the other would cost as much again
 
     def bounded(me, v0, leader_d, leader_v_along, has_leader, standstill=OWN_STANDSTILL):
-        lowest, highest = physics.idm_bounds(physics.SYMBOLIC, spec.bounds, g.speed_limit, me[3], leader_d,
-                                             leader_v_along, has_leader, standstill)
-        return ca.if_else(upper > 0.5, highest, lowest)
+        return physics.idm_bounds(physics.SYMBOLIC, spec.bounds, g.speed_limit, me[3], leader_d, leader_v_along,
+                                  has_leader, standstill, side=side)
     return bounded
 
 
@@ -432,7 +433,7 @@ def _leader(g, me, candidates, route):
     return best_d, best_v, best_d < BIG  # every distance on the road is far below BIG
 
 
-def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.Function:
+def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper: bool = False) -> ca.Function:
     """step(s, p, u_m, m) -> (s_next, gaps, dy, a_ego): one simulation step of the roll-out.
 
     s: the vehicles' states [x, y, heading, speed], the ego then each neighbour
@@ -440,7 +441,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     (4·N). u_m: the ego's correction during this step; m: the step's index.
     It does not depend on the horizon, so one compiled step serves every T_n.
     Without `second_changes`, it ignores `first_route` and `first_standstill`: the
-    same results wherever every first_route equals its origin_route, for less work.
+    same results wherever every first_route equals its origin_route, for less work. With driver
+    bounds, `upper` builds the upper world's step, else the lower world's (driver_idm).
     """
     n, dt = spec.n_neighbours, spec.dt
     n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
@@ -469,9 +471,9 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     ramp_y = [_ramp_centre_y(g, st[0]) for st in states]  # the ramp's centre y at each vehicle's x
     x, y, psi, v = _bicycle(ego, trig[0], _steering_tan(g, *ego, ego_route), acc_e, dt)
     new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
-    idms = [driver_idm(spec, g, q["upper"]) for q in nb]  # each neighbour's IDM, on its bound's side
+    idm_world = driver_idm(spec, g, upper)
     for i in range(n):
-        me, q, idm = states[1 + i], nb[i], idms[i]
+        me, q, idm = states[1 + i], nb[i], idm_world
         target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
         c_me, s_me = trig[1 + i]
         # IDM's `projected` relative speeds, v·cos(ψ − ψ_me), by the angle-difference identity.
@@ -509,7 +511,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
         x, y, psi, v = _bicycle(me, trig[1 + i], ca.if_else(crashed, 0.0, tan_delta),
                                 ca.if_else(crashed, -me[3], acc), dt)
         new_states.append((x, y, psi, ca.fmax(v, 0.0)))  # MergeHDV stops, never reverses
-    new_externals = [_external_step(slot, ext, m * dt, g, dt, idms[i]) for i in range(n)
+    new_externals = [_external_step(slot, ext, m * dt, g, dt, idm_world) for i in range(n)
                      for slot, ext in zip(slots[i], externals[i])]
     ego = new_states[0]
     # Gaps between the axis-aligned boxes of the (rotated) vehicles: a lane-changing car's
@@ -528,7 +530,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True) -> ca.
     row_gap.append(_obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, spec.lateral_margin, dt))
     row_clear.append(_swept_gap(obs_y - ego[1], 0.0 - ego_velocity[1], ey_e + half, dt))
     s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
-    return ca.Function("step" if second_changes else "step_one_change", [s_sym, p_sym, u_m, m],
+    return ca.Function(("step" if second_changes else "step_one_change") + ("_upper" if upper else ""),
+                       [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],
                        ["s", "p", "u_m", "m"], ["s_next", "gaps", "dy", "a_ego"], {"cse": True})
 
@@ -687,6 +690,9 @@ class Functions:
     rollout_one_change: ca.Function  # the same for columns without a second lane change (build_step)
     sensitivity: ca.Function  # (z_ego, p_ego, u) -> ego x, a, final v, and their Jacobians
     maps: dict  # (name, K) -> the function mapped over K candidates
+    # With driver bounds, the two above are the lower world's, and these the upper world's.
+    rollout_upper: ca.Function | None = None
+    rollout_one_change_upper: ca.Function | None = None
 
 
 @lru_cache(maxsize=16)
@@ -695,11 +701,13 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
     # The whole roll-out loop in C, not only its step: CasADi's virtual machine would otherwise
     # run the loop around the compiled step, at a cost per call.
     final = build_final(spec, geometry)
-    rollout, rollout_one_change = compile_functions([
-        build_rollout(spec, build_step(spec, geometry), final),
-        build_rollout(spec, build_step(spec, geometry, second_changes=False), final, name="rollout_one_change")])
+    worlds = (False, True) if spec.bounds is not None else (False,)
+    rollouts = compile_functions([
+        build_rollout(spec, build_step(spec, geometry, second, upper), final,
+                      name=("rollout" if second else "rollout_one_change") + ("_upper" if upper else ""))
+        for upper in worlds for second in (True, False)])
     (sensitivity,) = compile_functions([build_sensitivity(spec, geometry)])
-    return Functions(rollout, rollout_one_change, sensitivity, {})
+    return Functions(*rollouts[:2], sensitivity, {}, *rollouts[2:])
 
 
 def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:

@@ -116,11 +116,12 @@ def idm(ops, v, v0, d, v_front, has_leader, standstill=None, driver: Driver = NO
 
 
 def idm_bounds(ops, box: DriverBounds, speed_limit: float, v, d, v_front, has_leader, standstill=OWN_STANDSTILL,
-               desired: tuple | None = None):
+               desired: tuple | None = None, side: int | None = None):
     """(lowest, highest) `IDMVehicle.acceleration` over every driver in `box`, at speed v >= 0 behind
     a leader d >= 0 ahead at v_front (if `has_leader`); the desired speed is the box's, capped at
     `speed_limit`. `standstill`: OWN_STANDSTILL for the box's range, else that fixed distance;
-    `desired`: a known (lo, hi) desired speed instead of the box's (the ego's, judged by MOBIL).
+    `desired`: a known (lo, hi) desired speed instead of the box's (the ego's, judged by MOBIL);
+    `side` 0 or 1: only the lowest or the highest, for half the work.
 
     Exact, not an interval estimate. With s = √a, c = s0 + v·T and q = v·Δv / (2√b), IDM is
         a·F − (a/d²)·(c + q/s)² = s²·F − (s·c + q)² / d²,   F = 1 − (v/v0)^δ,
@@ -159,20 +160,22 @@ def idm_bounds(ops, box: DriverBounds, speed_limit: float, v, d, v_front, has_le
         near = ops.fmax(ops.fmax(s * c_lo + q_lo, 0.0), -(s * c_hi + q_hi))
         return s * s * f_hi - near * near / d2
 
-    tries = [s_lo, s_hi, clipped(-q_lo / c_lo), clipped(-q_hi / c_hi),
-             stationary(f_hi, c_lo, q_lo), stationary(f_hi, c_hi, q_hi)]
-    highest = highest_at(tries[0])
-    for s in tries[1:]:
-        highest = ops.fmax(highest, highest_at(s))
-    lowest = None
-    for c, q in ((c_lo, q_lo), (c_hi, q_hi)):  # the farthest of s·c + q from 0 is at one of its ends
-        for s in (s_lo, s_hi, stationary(f_lo, c, q)):
-            w = s * c + q
-            value = s * s * f_lo - w * w / d2
-            lowest = value if lowest is None else ops.fmin(lowest, value)
-    lowest = ops.if_else(has_leader, lowest, f_lo * ops.if_else(f_lo < 0, s_hi * s_hi, s_lo * s_lo))
-    highest = ops.if_else(has_leader, highest, f_hi * ops.if_else(f_hi < 0, s_lo * s_lo, s_hi * s_hi))
-    return lowest, highest
+    lowest = highest = None
+    if side != 0:
+        tries = [s_lo, s_hi, clipped(-q_lo / c_lo), clipped(-q_hi / c_hi),
+                 stationary(f_hi, c_lo, q_lo), stationary(f_hi, c_hi, q_hi)]
+        highest = highest_at(tries[0])
+        for s in tries[1:]:
+            highest = ops.fmax(highest, highest_at(s))
+        highest = ops.if_else(has_leader, highest, f_hi * ops.if_else(f_hi < 0, s_lo * s_lo, s_hi * s_hi))
+    if side != 1:
+        for c, q in ((c_lo, q_lo), (c_hi, q_hi)):  # the farthest of s·c + q from 0 is at one of its ends
+            for s in (s_lo, s_hi, stationary(f_lo, c, q)):
+                w = s * c + q
+                value = s * s * f_lo - w * w / d2
+                lowest = value if lowest is None else ops.fmin(lowest, value)
+        lowest = ops.if_else(has_leader, lowest, f_lo * ops.if_else(f_lo < 0, s_hi * s_hi, s_lo * s_lo))
+    return (lowest, highest) if side is None else (lowest if side == 0 else highest)
 
 
 def largest_desired_gap(box: DriverBounds, v: float, dv: float) -> float:

@@ -17,7 +17,7 @@ import numpy as np
 from shieldopt import scenario
 from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
-                             OBSTACLE_PARAMS, mapped, neighbour_offset, neighbour_rows_index, obstacle_index,
+                             OBSTACLE_PARAMS, mapped, neighbour_offset, neighbour_rows, neighbour_rows_index, obstacle_index,
                              param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.physics import OWN_STANDSTILL, DriverBounds
@@ -483,10 +483,16 @@ class Predictor:
         return preds[:k]
 
     def _rollouts(self, z0: np.ndarray, p: np.ndarray, u: np.ndarray) -> list[Prediction]:
-        """Roll out each column of p and u from z0; columns without a second lane change on the cheaper function."""
+        """Roll out each column of p and u from z0; columns without a second lane change on the cheaper
+        function, and with driver bounds each on its world's (NEIGHBOUR_PARAMS' `upper`)."""
         second = second_change_columns(p, self.n_neighbours)
+        upper = (neighbour_rows(p, self.n_neighbours, "upper")[0] > 0.5 if self.bounds is not None and self.n_neighbours
+                 else np.zeros(p.shape[1], dtype=bool))
         preds = [None] * p.shape[1]
-        for name, cols in (("rollout", np.flatnonzero(second)), ("rollout_one_change", np.flatnonzero(~second))):
+        groups = [(name + suffix, np.flatnonzero(cols & world))
+                  for suffix, world in (("", ~upper), ("_upper", upper))
+                  for name, cols in (("rollout", second), ("rollout_one_change", ~second))]
+        for name, cols in groups:
             if cols.size:
                 every = cols.size == p.shape[1]  # the usual case: no copies needed
                 outs = mapped(self.fns, name, cols.size)(z0[:, None], p if every else p[:, cols],
