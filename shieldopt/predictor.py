@@ -431,11 +431,15 @@ class Predictor:
         return OWN_STANDSTILL
 
     def select_neighbours(self, base, lanes: set[int], arrays: RoadArrays, lane_of: list[int], ego_k: int) -> list:
-        """The N nearest vehicles, by longitudinal distance, within the perception distance.
+        """The N nearest vehicles, by longitudinal distance, within the perception distance, the
+        nearest one ahead on each of `lanes` always among them.
 
         The observation's rule (the ego's lane and the adjacent ones), extended
         to the lanes that the candidate actions lead to: a merging ego must see
-        the traffic beside the lane it merges into. `lanes`: the ego's and its targets';
+        the traffic beside the lane it merges into. The leaders come first: an unmodelled
+        vehicle is bounded over the horizon but has no terminal condition, so a leader left
+        out for nearer cars beside could end a certified plan too close behind it (a merge-lane
+        queue 35 m ahead, behind five cars beside, was rear-ended so). `lanes`: the ego's and its targets';
         `arrays`, `lane_of` (each road vehicle's `scenario.lane_number`) and the ego's index
         `ego_k` are the snapshot's.
         """
@@ -448,9 +452,17 @@ class Predictor:
                 and lane in near_lanes]
         along = along_lane(ego.lane)  # ordered as by ego.lane_distance_to
         s_e = along(x_e, y_e)
-        near.sort(key=lambda k: abs(along(xs[k], ys[k]) - s_e))
-        near = [vehicles[k] for k in near[:n]]
-        return near + [None] * (n - len(near))
+        offset = {k: along(xs[k], ys[k]) - s_e for k in near}
+        near.sort(key=lambda k: abs(offset[k]))
+        leaders = []
+        for lane in sorted(lanes):
+            ahead = [k for k in near if lane_of[k] == lane and offset[k] >= 0]
+            if ahead:
+                leaders.append(ahead[0])  # near is in order of distance
+        leaders = list(dict.fromkeys(leaders))[:n]
+        rest = [k for k in near if k not in leaders][:n - len(leaders)]
+        chosen = sorted(leaders + rest, key=lambda k: abs(offset[k]))
+        return [vehicles[k] for k in chosen] + [None] * (n - len(chosen))
 
     def predict(self, snap: Snapshot, actions: list[int], corrections: np.ndarray | None = None,
                 jacobians: bool = False) -> list[Prediction]:

@@ -583,3 +583,34 @@ def test_each_branch_names_the_rule_that_made_it():
     assert changes and all(c["rule"] in BRANCH_RULES for c in changes)
     assert {c["vehicle"] for c in changes} <= {j for j, v in enumerate(snap.neighbours) if v is not None}
     assert Predictor(7).snapshot(env).branch_record(1)["worlds"] == ["nominal"]
+
+
+def test_the_leader_on_each_of_the_egos_lanes_is_always_modelled():
+    """However many cars are nearer beside, the nearest one ahead on the ego's lane and on every lane
+    its candidates lead to is one of the modelled neighbours (it would otherwise have no terminal
+    condition). Hard traffic, with two modelled neighbours so that the rule has to bite."""
+    from shieldopt.snapshot import RoadArrays
+    env = shieldopt.make_env("hard", seed=2)
+    env.reset()
+    predictor = Predictor(7, n_neighbours=2)
+    bit = 0
+    for _ in range(25):
+        snap = predictor.snapshot(env)
+        base = env.unwrapped
+        ego = base.vehicle
+        lanes = {scenario.lane_number(t[2]) for t in snap.ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
+        s_e = ego.lane.local_coordinates(ego.position)[0]
+        for lane in lanes:
+            ahead = [v for v in base.road.vehicles if v is not ego and scenario.lane_number(v.lane_index) == lane
+                     and ego.lane.local_coordinates(v.position)[0] >= s_e
+                     and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE]
+            if ahead:
+                leader = min(ahead, key=lambda v: ego.lane.local_coordinates(v.position)[0])
+                assert any(v is leader for v in snap.neighbours)
+                nearest = sorted((v for v in base.road.vehicles if v is not ego),
+                                 key=lambda v: abs(ego.lane.local_coordinates(v.position)[0] - s_e))[:2]
+                bit += not any(v is leader for v in nearest)
+        _, _, terminated, truncated, _ = env.step(1)
+        if terminated or truncated:
+            break
+    assert bit > 0  # some leader was not among the two nearest, and was modelled all the same

@@ -313,14 +313,14 @@ def test_sb3_trains_through_the_wrapper_unchanged():
 
 @pytest.mark.parametrize("envelope", [True, False])
 def test_certificates_bound_the_unmodelled_vehicles(envelope, monkeypatch):
-    """With one modelled neighbour in hard traffic most vehicles are unmodelled: without their
+    """With no modelled neighbour in hard traffic every vehicle is unmodelled: without their
     reachable-set bound the certificates are refuted (the negative control), with it they hold."""
     from shieldopt.predictor import Predictor
     from shieldopt.recheck import recheck
 
     if not envelope:
         monkeypatch.setattr(Predictor, "unmodelled_envelope", lambda self, *args: None)
-    shield = Shield("optimisation", 7, n_neighbours=1)
+    shield = Shield("optimisation", 7, n_neighbours=0)
     verdicts = []
 
     def on_decision(env, decision):
