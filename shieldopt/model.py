@@ -118,6 +118,16 @@ def terminal_offset(terminal, j: int):
     return terminal[3 + 2 * j]
 
 
+def terminal_offsets(terminal):
+    """Every object's final x less the ego's, from a terminal vector (a view)."""
+    return terminal[3::2]
+
+
+def ego_final_speed(terminal):
+    """The ego's final speed, from a terminal vector."""
+    return terminal[0]
+
+
 @dataclass(frozen=True)
 class Geometry:
     """The lanes of the merging road, as the predictor needs them [m, rad/m, rad]."""

@@ -37,7 +37,8 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan
+from shieldopt.model import (LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan, ego_final_speed,
+                             terminal_offset, terminal_offsets, terminal_speed)
 from shieldopt.physics import DriverBounds
 from shieldopt.plan import Plan, stopping_distance
 from shieldopt.predictor import IDLE, Predictor, StateError
@@ -218,7 +219,7 @@ class Shield:
         overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
         gaps = pred.gaps
         # The ego's roll-out, so its stopping distance, is the same in every branch.
-        stop_lead = stopping_distance(float(pred.terminal[0]), s.a_min, self.predictor.spec)[0]
+        stop_lead = stopping_distance(float(ego_final_speed(pred.terminal)), s.a_min, self.predictor.spec)[0]
         # The terminal slack in plain floats, per object, merged over the branches (as in terminal_slack).
         slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
         turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
@@ -266,7 +267,7 @@ class Shield:
         `stop_lead`, optional: D(v_e), if already worked out.
         """
         if stop_lead is None:
-            stop_lead = stopping_distance(float(pred.terminal[0]), self.settings.a_min, self.predictor.spec)[0]
+            stop_lead = stopping_distance(float(ego_final_speed(pred.terminal)), self.settings.a_min, self.predictor.spec)[0]
         slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
         return np.array(slack), np.array(constrained, dtype=bool)
 
@@ -274,7 +275,7 @@ class Shield:
         """terminal_slack's (slack, constrained), as lists of plain floats and bools."""
         s = self.settings
         terminal = pred.terminal.tolist()
-        v_e = terminal[0]
+        v_e = ego_final_speed(terminal)
         stop_e = v_e ** 2 / (2 * -s.a_min)
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
@@ -282,7 +283,7 @@ class Shield:
         slack, constrained = [], []
         for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
                                                                  overlap[:, 0].tolist(), pred.gaps[:, -1].tolist())):
-            v_j, dx = terminal[2 + 2 * j], terminal[3 + 2 * j]
+            v_j, dx = terminal_speed(terminal, j), terminal_offset(terminal, j)
             near = at_end or abs(dy_t) < near_y or (heading is not None and heading[j])
             ahead = dx > 0
             constrained.append(near and (ahead or (dx < 0 and not at_start)))  # the leaders and those followers
@@ -315,7 +316,7 @@ class Shield:
             travel = to_centre
         offset = np.abs(y_e + travel - pred.lane_y)  # from each follower's lane centre
         in_the_way = offset - half_e - VEHICLE_WIDTH / 2 < self.settings.lateral_margin
-        return pred.moving & (pred.terminal[3::2] < 0) & (offset > reach) & in_the_way
+        return pred.moving & (terminal_offsets(pred.terminal) < 0) & (offset > reach) & in_the_way
 
     def _ego_reaches_past_its_lane(self, pred: Prediction) -> bool:
         """Whether the ego ends the roll-out turned so far that it may stop in a follower's way
@@ -458,8 +459,8 @@ class Shield:
         per = self.predictor.spec.steps_per_action
         # Terminal slack (terminal_slack), the others held on their paths: the ego's stopping
         # distance enters with a minus sign for a leader, a plus sign for a follower.
-        side = np.sign(p.terminal[3::2])[:, None]
-        v_e = float(p.terminal[0])
+        side = np.sign(terminal_offsets(p.terminal))[:, None]
+        v_e = float(ego_final_speed(p.terminal))
         d_stop = np.where(side > 0, stopping_distance(v_e, s.a_min, self.predictor.spec)[1], v_e / -s.a_min)
         jac_slack = a.jac_gaps[:, -1, :] - side * d_stop * p.jac_v_ego[None, :]
         # The QP sees the gaps at the end of each policy step and the acceleration at its
