@@ -5,7 +5,7 @@
 # table: scripts/guarantee_table.py. Narrow the run with EPISODES (default 100), SEED (default 13, verify's
 # stream), SHIELDS (default optimisation; also heuristic, none), BOUNDS (whom the shield's certificates
 # hold for, default family; also nominal, highway-env's driver), DRIVERS (default nominal family), POLICIES
-# and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/).
+# and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/, another seed's to ..._seedS/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 for shield in ${SHIELDS:-optimisation}; do
@@ -17,6 +17,7 @@ for shield in ${SHIELDS:-optimisation}; do
         mode="${MODE:-hard}"
         out="results/shield/guarantee/${label}/${drivers}_${policy}"
         [ "$mode" = hard ] || out="${out}_${mode}"
+        [ "${SEED:-13}" = 13 ] || out="${out}_seed${SEED}"  # another seed's episodes: rows of their own
         "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode "$mode" --episodes "${EPISODES:-100}" \
           --seed "${SEED:-13}" --policy "$policy" --shield "$shield" --bounds "$bounds" --drivers "$drivers" \
           --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
