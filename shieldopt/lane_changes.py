@@ -311,7 +311,7 @@ def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: i
         braking = max(braking, arrays.follower_idm(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
                                                    arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i], True))
     elif today:
-        braking = max(braking, arrays.idm(new_rear, i) if arrays.bounds is None else arrays.idm_behind(new_rear, i))
+        braking = max(braking, arrays.idm_behind(new_rear, i))
     return braking >= -arrays.braking_limit(vehicle)
 
 

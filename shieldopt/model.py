@@ -717,7 +717,8 @@ def functions(spec: ModelSpec, geometry: Geometry) -> Functions:
                       name=("rollout" if second else "rollout_one_change") + ("_upper" if upper else ""))
         for upper in worlds for second in (True, False)])
     (sensitivity,) = compile_functions([build_sensitivity(spec, geometry)])
-    return Functions(*rollouts[:2], sensitivity, {}, *rollouts[2:])
+    upper = dict(rollout_upper=rollouts[2], rollout_one_change_upper=rollouts[3]) if spec.bounds is not None else {}
+    return Functions(rollouts[0], rollouts[1], sensitivity, {}, **upper)
 
 
 def neighbour_rows(p: np.ndarray, n: int, name: str) -> np.ndarray:

@@ -136,9 +136,11 @@ def idm_bounds(ops, box: DriverBounds, speed_limit: float, v, d, v_front, has_le
     vp = ops.fmax(v, 0.0)
     f_lo = 1 - (vp / v0_lo) ** IDM_DELTA
     f_hi = 1 - (vp / v0_hi) ** IDM_DELTA
-    if has_leader is False:  # the free road: a·F alone
-        return (f_lo * ops.if_else(f_lo < 0, s_hi * s_hi, s_lo * s_lo),
-                f_hi * ops.if_else(f_hi < 0, s_lo * s_lo, s_hi * s_hi))
+    # The free road, a·F alone: a's end by F's sign.
+    free_lowest = f_lo * ops.if_else(f_lo < 0, s_hi * s_hi, s_lo * s_lo)
+    free_highest = f_hi * ops.if_else(f_hi < 0, s_lo * s_lo, s_hi * s_hi)
+    if has_leader is False:
+        return free_lowest, free_highest
     fixed = standstill >= 0
     c_lo = ops.if_else(fixed, standstill, box.distance_wanted[0]) + vp * box.time_wanted[0]
     c_hi = ops.if_else(fixed, standstill, box.distance_wanted[1]) + vp * box.time_wanted[1]
@@ -167,14 +169,14 @@ def idm_bounds(ops, box: DriverBounds, speed_limit: float, v, d, v_front, has_le
         highest = highest_at(tries[0])
         for s in tries[1:]:
             highest = ops.fmax(highest, highest_at(s))
-        highest = ops.if_else(has_leader, highest, f_hi * ops.if_else(f_hi < 0, s_lo * s_lo, s_hi * s_hi))
+        highest = ops.if_else(has_leader, highest, free_highest)
     if side != 1:
         for c, q in ((c_lo, q_lo), (c_hi, q_hi)):  # the farthest of s·c + q from 0 is at one of its ends
             for s in (s_lo, s_hi, stationary(f_lo, c, q)):
                 w = s * c + q
                 value = s * s * f_lo - w * w / d2
                 lowest = value if lowest is None else ops.fmin(lowest, value)
-        lowest = ops.if_else(has_leader, lowest, f_lo * ops.if_else(f_lo < 0, s_hi * s_hi, s_lo * s_lo))
+        lowest = ops.if_else(has_leader, lowest, free_lowest)
     return (lowest, highest) if side is None else (lowest if side == 0 else highest)
 
 

@@ -197,12 +197,17 @@ class RoadArrays:
         return physics.idm_bounds(physics.NUMERIC, self.bounds, self.geometry.speed_limit, v, d, v_front, True,
                                   desired=(target_speed, target_speed) if known_speed else None)[1]
 
-    def idm_behind(self, rear: int | None, i: int) -> float:
-        """`follower_idm` of object `rear` behind object i, as they are (0 for none or a static object)."""
+    def idm_behind(self, rear: int | None, i: int, d: float | None = None) -> float:
+        """`follower_idm` of object `rear` behind object i, `d` metres behind it (default: as they are,
+        then kept as `idm` keeps it without driver bounds); 0 for none or a static object."""
         if rear is None or not self._is_vehicle[rear]:
             return 0.0
+        if d is None:
+            if self.bounds is None:
+                return self.idm(rear, i)
+            d = self._x[i] - self._x[rear]
         v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
-        return self.follower_idm(self._speed[rear], self._target_speed[rear], self._x[i] - self._x[rear], v_front,
+        return self.follower_idm(self._speed[rear], self._target_speed[rear], d, v_front,
                                  known_speed=not is_kind(self.objects[rear], IDMVehicle))
 
     def set_target_speed(self, i: int, value: float) -> None:
@@ -280,11 +285,7 @@ class RoadArrays:
         """
         rear, x_i, x_rear = self.kept(("follower", i, route, t, tuple(sorted(exclude))),
                                       lambda: self._follower_at(i, route, t, exclude))
-        if rear is None or not self._is_vehicle[rear]:
-            return rear, 0.0
-        v_front = self._speed[i] * math.cos(self._heading[i] - self._heading[rear])
-        return rear, self.follower_idm(self._speed[rear], self._target_speed[rear], x_i - x_rear, v_front,
-                                       known_speed=not is_kind(self.objects[rear], IDMVehicle))
+        return rear, self.idm_behind(rear, i, x_i - x_rear)
 
     def _follower_at(self, i: int, route: int, t: float, exclude) -> tuple[int | None, float, float]:
         """The follower's index, and i's and its x at t."""
