@@ -80,3 +80,28 @@ def test_family_drivers_act_on_their_own_parameters(fast):
             env.step(1)
         gaps.append(follower.lane_distance_to(leader))
     assert gaps[1] > gaps[0] + 10.0
+
+
+def test_a_family_driver_cuts_into_the_egos_box_where_the_nominal_driver_does_not():
+    """SPEC §6.3's family holds drivers whose MOBIL (highway-env's own) changes lanes onto the ego with the
+    two boxes overlapping: a soft driver's IDM desired gap s0 + v·T + v·Δv/(2√(ab)) for the ego behind it
+    is near 0 when it is about 2 m/s faster than a 15 m/s ego, so the ego's braking it imposes is small at
+    any distance. No plan of the ego's is safe against such a driver beside it (scripts/family_cut_ins.py)."""
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    road = Road(network=RoadNetwork.straight_road_network(lanes=2, length=1000), np_random=np.random.default_rng(0))
+    lane0, lane1 = (road.network.get_lane(("0", "1", k)) for k in (0, 1))
+    ego = ControlledVehicle(road, lane0.position(300.0, 0.0), speed=15.0, target_speed=25.0)
+    driver = IDMVehicle(road, lane1.position(301.0, 0.0), speed=17.0, target_speed=26.0)  # 1 m ahead: side by side
+    slow_leader = IDMVehicle(road, lane1.position(330.0, 0.0), speed=12.0)  # the incentive to change
+    road.vehicles.extend([ego, driver, slow_leader])
+    soft = {"TIME_WANTED": 0.5, "DISTANCE_WANTED": 7.0, "COMFORT_ACC_MAX": 1.0, "COMFORT_ACC_MIN": -1.0,
+            "POLITENESS": 0.0, "LANE_CHANGE_MIN_ACC_GAIN": 0.0, "LANE_CHANGE_MAX_BRAKING_IMPOSED": 5.0}
+    assert all(DRIVER_FAMILY[name][0] <= value <= DRIVER_FAMILY[name][1] for name, value in soft.items())
+    assert driver.mobil(ego.lane_index) is False  # highway-env's nominal driver: the ego would brake too hard
+    for name, value in soft.items():
+        setattr(driver, name, value)
+    assert abs(driver.position[0] - ego.position[0]) < ControlledVehicle.LENGTH  # the boxes overlap along x
+    assert driver.mobil(ego.lane_index) is True
