@@ -18,7 +18,10 @@ def row(summary: dict) -> list[str]:
     (mode, m), = summary["modes"].items()
     causes = ", ".join(f"{k} {v}" for k, v in sorted(m.get("dead_end_causes", {}).items())) or "-"
     shield = summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
-    return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}", str(m["collisions"]),
+    # who was changing lanes at each crash with a vehicle (runs before this count have none)
+    changers = ", ".join(f"{k} {v}" for k, v in sorted(m.get("collision_lane_changers", {}).items()))
+    collisions = f"{m['collisions']} (lane changer: {changers})" if changers else str(m["collisions"])
+    return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}", collisions,
             f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
             f"{m['success_rate']:.2f}", str(m.get("step_limit_episodes", "-")), f"{m['avg_speed']:.2f}",
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]

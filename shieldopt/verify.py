@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from shieldopt import make_env, seeds
-from shieldopt.collisions import classify_collision
+from shieldopt.collisions import classify_collision, lane_changer
 from shieldopt.drivers import POLICIES, Policy
 from shieldopt.io import atomic_write_json, publish
 from shieldopt.policy import MLPPolicy
@@ -165,6 +165,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     rec.mode, rec.decisions = mode, []
     speeds, lengths, crashes, successes, hdv, step_limit = [], [], 0, 0, 0, 0
     types: dict[str, int] = {}
+    changers: dict[str, int] = {}  # who was changing lanes at each crash with a vehicle (lane_changer)
     for episode, seed in enumerate(reset_seeds):
         rec.episode, rec.seed = episode, seed
         rng = np.random.default_rng(seed)
@@ -186,6 +187,9 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         kind = classify_collision(env)
         if kind:
             types[kind] = types.get(kind, 0) + 1
+        changer = lane_changer(env)
+        if changer:
+            changers[changer] = changers.get(changer, 0) + 1
         bar.update(1)
     env.close()
     d = rec.decisions
@@ -198,6 +202,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         "episodes": n, "episode_seeds": reset_seeds, "seed_stream": seeds.describe("verify", mode, cfg.seed),
         "collisions": crashes, "collision_rate": crashes / n, "collision_ci95": [lo, hi],
         "collision_types": types,
+        "collision_lane_changers": changers,
         "avg_speed": float(np.mean(speeds)) if speeds else None,
         "success_rate": successes / n, "mean_length": float(np.mean(lengths)),
         "step_limit_episodes": step_limit,
