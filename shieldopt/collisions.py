@@ -29,20 +29,18 @@ def classify_collision(env) -> str | None:
 
 def lane_changer(env) -> str | None:
     """Who was changing lanes at the ego's crash with a vehicle: "hdv" (the nearest other vehicle), "ego",
-    "both" or "neither"; None if the ego has not crashed or there is no other vehicle.
+    "both" or "neither"; None if the ego has not crashed, or crashed into an obstacle.
 
     A vehicle is changing lanes while its target lane is not its lane, or while it is more than CHANGING_DY
     off its lane's centre (an HDV that aborts a change half-way keeps its offset). An HDV that cuts into the
     ego's box is, typically, the family's soft driver of `scripts/family_cut_ins.py`: no plan of the ego's
     escapes it once it is alongside.
     """
+    if classify_collision(env) in (None, "obstacle", "unknown"):
+        return None
     base = env.unwrapped
     ego = base.vehicle
-    if not ego.crashed:
-        return None
     others = [v for v in base.road.vehicles if v is not ego]
-    if not others:
-        return None
     partner = min(others, key=lambda v: np.linalg.norm(v.position - ego.position))
     ego_changing = _changing(ego)
     hdv_changing = _changing(partner)

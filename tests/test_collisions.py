@@ -39,3 +39,9 @@ def test_an_hdv_cutting_in_is_told_from_the_ego_changing_lanes():
     assert lane_changer(ego_change) == "ego"
     steady = _crash(hdv_offset=0.0, hdv_target_lane=0)
     assert classify_collision(steady) == "hit the leader" and lane_changer(steady) == "neither"
+
+
+def test_no_lane_changer_without_a_crash():
+    env = shieldopt.make_env("easy", seed=0)
+    env.reset(seed=3)
+    assert classify_collision(env) is None and lane_changer(env) is None
