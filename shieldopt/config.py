@@ -115,7 +115,8 @@ SETTINGS: dict[str, Setting] = {
     "fast_observation": Setting(True, "use the pandas-free observation (same values)", _is_bool,
                                 "true or false"),
     "drivers": Setting("nominal", "HDV parameters: highway-env's defaults, or drawn per vehicle from "
-                       "shieldopt.traffic.DRIVER_FAMILY at spawn", lambda v: v in scenario.DRIVER_KINDS,
+                       "shieldopt.traffic.DRIVER_FAMILY at spawn (family-clear: the same drivers, whose MOBIL "
+                       "never changes onto a lane beside a car it would overlap)", lambda v: v in scenario.DRIVER_KINDS,
                        f"one of {list(scenario.DRIVER_KINDS)}"),
     "fast_simulation": Setting(True, "simulate with shieldopt.fastsim's float physics (the same episodes)",
                                _is_bool, "true or false"),

@@ -14,7 +14,9 @@ MODES: dict[str, tuple[int, int]] = {
     "medium": (9, 12),
     "hard": (13, 15),
 }
-DRIVER_KINDS = ("nominal", "family")  # HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3)
+# HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3); "family-clear": the family's
+# parameters, and MOBIL also refuses a change whose new leader or follower it would overlap (traffic.MergeHDV).
+DRIVER_KINDS = ("nominal", "family", "family-clear")
 # Whom a shield's certificates hold for (ShieldSettings.drivers): every driver of the family's box, or the nominal one.
 BOUND_KINDS = ("family", "nominal")
 

@@ -30,12 +30,28 @@ from shieldopt import scenario
 from shieldopt.fastsim import FastControlledVehicle, FastIDMVehicle
 
 MERGE_STANDSTILL_DISTANCE = MDPVehicle.LENGTH + 1.0  # [m] centre to centre: a 1 m bumper gap
+KEEP_CLEAR_GAP = 1.0  # [m] the bumper gap a keeps_clear driver leaves to its new leader and follower
 
 
 class MergeHDV(IDMVehicle):
     """highway-env's IDM/MOBIL vehicle that retries the merge when stopped on the merge lane."""
 
     retry_stopped_merge: bool = True
+    # MOBIL judges a change by the new follower's braking alone; a soft family driver's IDM then accepts
+    # one with the two cars side by side (scripts/family_cut_ins.py). A keeps_clear driver also
+    # refuses a change that leaves less than KEEP_CLEAR_GAP to its new leader or follower (drivers="family-clear").
+    keeps_clear: bool = False
+
+    def mobil(self, lane_index) -> bool:
+        if self.keeps_clear and not self.clear_of(lane_index):
+            return False
+        return super().mobil(lane_index)
+
+    def clear_of(self, lane_index) -> bool:
+        """Whether the new leader and follower on `lane_index` are more than KEEP_CLEAR_GAP away, bumper to bumper."""
+        lane = self.road.network.get_lane(lane_index)
+        return all(other is None or abs(self.lane_distance_to(other, lane)) > (self.LENGTH + other.LENGTH) / 2
+                   + KEEP_CLEAR_GAP for other in self.road.neighbour_vehicles(self, lane_index))
 
     def change_lane_policy(self) -> None:
         super().change_lane_policy()

@@ -91,10 +91,12 @@ def test_a_family_driver_cuts_into_the_egos_box_where_the_nominal_driver_does_no
     from highway_env.vehicle.behavior import IDMVehicle
     from highway_env.vehicle.controller import ControlledVehicle
 
+    from shieldopt.traffic import MergeHDV
+
     road = Road(network=RoadNetwork.straight_road_network(lanes=2, length=1000), np_random=np.random.default_rng(0))
     lane0, lane1 = (road.network.get_lane(("0", "1", k)) for k in (0, 1))
     ego = ControlledVehicle(road, lane0.position(300.0, 0.0), speed=15.0, target_speed=25.0)
-    driver = IDMVehicle(road, lane1.position(301.0, 0.0), speed=17.0, target_speed=26.0)  # 1 m ahead: side by side
+    driver = MergeHDV(road, lane1.position(301.0, 0.0), speed=17.0, target_speed=26.0)  # 1 m ahead: side by side
     slow_leader = IDMVehicle(road, lane1.position(330.0, 0.0), speed=12.0)  # the incentive to change
     road.vehicles.extend([ego, driver, slow_leader])
     soft = {"TIME_WANTED": 0.5, "DISTANCE_WANTED": 7.0, "COMFORT_ACC_MAX": 1.0, "COMFORT_ACC_MIN": -1.0,
@@ -105,3 +107,15 @@ def test_a_family_driver_cuts_into_the_egos_box_where_the_nominal_driver_does_no
         setattr(driver, name, value)
     assert abs(driver.position[0] - ego.position[0]) < ControlledVehicle.LENGTH  # the boxes overlap along x
     assert driver.mobil(ego.lane_index) is True
+    driver.keeps_clear = True  # drivers="family-clear": the same driver, who also keeps a bumper gap
+    assert driver.mobil(ego.lane_index) is False
+
+
+def test_family_clear_drivers_are_the_family_drivers_keeping_clear():
+    family, clear = (shieldopt.make_env("hard", seed=4, drivers=kind) for kind in ("family", "family-clear"))
+    for env in (family, clear):
+        env.reset()
+    np.testing.assert_array_equal(_parameters(family), _parameters(clear))
+    np.testing.assert_array_equal(_placement(family), _placement(clear))
+    assert all(v.keeps_clear for v in clear.unwrapped.road.vehicles[1:])
+    assert not any(v.keeps_clear for v in family.unwrapped.road.vehicles[1:])
