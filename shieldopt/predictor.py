@@ -432,7 +432,7 @@ class Predictor:
 
     def select_neighbours(self, base, lanes: set[int], arrays: RoadArrays, lane_of: list[int], ego_k: int) -> list:
         """The N nearest vehicles, by longitudinal distance, within the perception distance, the
-        nearest one ahead on each of `lanes` always among them.
+        nearest one ahead on each of `lanes`, and the nearest one ahead changing onto it, always among them.
 
         The observation's rule (the ego's lane and the adjacent ones), extended
         to the lanes that the candidate actions lead to: a merging ego must see
@@ -454,12 +454,16 @@ class Predictor:
         s_e = along(x_e, y_e)
         offset = {k: along(xs[k], ys[k]) - s_e for k in near}
         near.sort(key=lambda k: abs(offset[k]))
-        leaders = []
+        leaders, joining = [], []
         for lane in sorted(lanes):
             ahead = [k for k in near if lane_of[k] == lane and offset[k] >= 0]
-            if ahead:
-                leaders.append(ahead[0])  # near is in order of distance
-        leaders = list(dict.fromkeys(leaders))[:n]
+            # and the nearest changing onto it, after the leaders: once there it is a leader too (a car
+            # creeping off a queue into the lane ahead was side-swiped, unmodelled, by a plan that drove past it)
+            onto = [k for k in near if lane_of[k] != lane and offset[k] >= 0
+                    and scenario.lane_number(vehicles[k].target_lane_index) == lane]
+            leaders += ahead[:1]  # near is in order of distance
+            joining += onto[:1]
+        leaders = list(dict.fromkeys(leaders + joining))[:n]
         rest = [k for k in near if k not in leaders][:n - len(leaders)]
         chosen = sorted(leaders + rest, key=lambda k: abs(offset[k]))
         return [vehicles[k] for k in chosen] + [None] * (n - len(chosen))

@@ -614,3 +614,33 @@ def test_the_leader_on_each_of_the_egos_lanes_is_always_modelled():
         if terminated or truncated:
             break
     assert bit > 0  # some leader was not among the two nearest, and was modelled all the same
+
+
+def test_the_nearest_car_changing_onto_each_of_the_egos_lanes_is_modelled():
+    """A car ahead changing onto the ego's lane, or a lane its candidates lead to, will be a leader
+    there: it is modelled, so that it has a terminal condition (traced: a car creeping off the
+    merge-lane queue into the lane ahead, left out for nearer cars, was side-swiped by a plan that
+    drove past it; hard mode, nominal drivers, verify seed 15)."""
+    env = shieldopt.make_env("hard", seed=2, drivers="family")  # the family's drivers change lanes more often
+    env.reset()
+    predictor = Predictor(7, n_neighbours=5)
+    checked = 0
+    for _ in range(200):
+        snap = predictor.snapshot(env)
+        base = env.unwrapped
+        ego = base.vehicle
+        lanes = {scenario.lane_number(t[2]) for t in snap.ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
+        s_e = ego.lane.local_coordinates(ego.position)[0]
+        for lane in lanes:
+            onto = [v for v in base.road.vehicles if v is not ego
+                    and scenario.lane_number(v.target_lane_index) == lane != scenario.lane_number(v.lane_index)
+                    and ego.lane.local_coordinates(v.position)[0] >= s_e
+                    and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE]
+            if onto:
+                nearest = min(onto, key=lambda v: ego.lane.local_coordinates(v.position)[0])
+                assert any(v is nearest for v in snap.neighbours)
+                checked += 1
+        _, _, terminated, truncated, _ = env.step(1)
+        if terminated or truncated:
+            env.reset()
+    assert checked > 0  # some car was changing onto one of the ego's lanes ahead
