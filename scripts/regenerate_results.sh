@@ -33,7 +33,8 @@ for part in "${parts[@]}"; do
       bash scripts/shield_guarantee.sh && "$PY" scripts/guarantee_table.py
       "$PY" scripts/shield_tables.py
       "$PY" scripts/refutation_causes.py --episodes 20 --out results/shield/refutation_causes_random.json
-      "$PY" scripts/example_decision.py ;;
+      "$PY" scripts/example_decision.py
+      "$PY" scripts/family_cut_ins.py ;;
     scenario)
       "$PY" scripts/scenario_facts.py ;;
     floors)
