@@ -10,7 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-COLUMNS = ("drivers", "policy", "shield (bounds)", "episodes", "collisions", "refuted / certified", "dead ends (causes)", "backups",
+COLUMNS = ("drivers", "policy", "shield (bounds)", "episodes (verify seed)", "collisions", "refuted / certified", "dead ends (causes)", "backups",
            "merge success", "step-limit episodes", "avg speed [m/s]", "interventions / decisions", "code (git)")
 
 
@@ -21,7 +21,7 @@ def row(summary: dict) -> list[str]:
     # who was changing lanes at each crash with a vehicle (runs before this count have none)
     changers = ", ".join(f"{k} {v}" for k, v in sorted(m.get("collision_lane_changers", {}).items()))
     collisions = f"{m['collisions']} (lane changer: {changers})" if changers else str(m["collisions"])
-    return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}", collisions,
+    return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}, seed {summary['seed']}", collisions,
             f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
             f"{m['success_rate']:.2f}", str(m.get("step_limit_episodes", "-")), f"{m['avg_speed']:.2f}",
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     order = ["hard", "medium", "easy"]
     summaries.sort(key=lambda s: (order.index(next(iter(s["modes"]))), s.get("drivers", "nominal"), s["policy"],
                                   s["shield"] != "optimisation",
-                                  s["shield"], s.get("bounds", "nominal")))
+                                  s["shield"], s.get("bounds", "nominal"), s["seed"]))
     if not summaries:
         print(f"no summary.json under {args.dir}", file=sys.stderr)
         return 2
