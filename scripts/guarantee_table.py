@@ -27,6 +27,26 @@ def row(summary: dict) -> list[str]:
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
 
 
+def totals(summaries: list[dict]) -> list[str]:
+    """One line per mode, kind of driver, shield and code revision: the runs' episodes and outcomes added up."""
+    groups: dict[tuple, list[dict]] = {}
+    for summary in summaries:
+        (mode, m), = summary["modes"].items()
+        shield = summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
+        key = (mode, summary.get("drivers", "nominal"), shield, summary["provenance"]["git"])
+        groups.setdefault(key, []).append(m)
+    head = ("mode", "drivers", "shield (bounds)", "code (git)", "episodes", "collisions", "refuted / certified",
+            "dead ends", "step-limit episodes")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (mode, drivers, shield, git), ms in groups.items():
+        lines.append("| " + " | ".join([mode, drivers, shield, git, str(sum(m["episodes"] for m in ms)),
+                                        str(sum(m["collisions"] for m in ms)),
+                                        f"{sum(m['violations'] for m in ms)} / {sum(m['certified'] for m in ms)}",
+                                        str(sum(m.get("dead_ends", 0) for m in ms)),
+                                        str(sum(m.get("step_limit_episodes", 0) for m in ms))]) + " |")
+    return lines
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=Path("results/shield/guarantee"))
@@ -49,6 +69,7 @@ def main(argv=None) -> int:
              "`bash scripts/shield_guarantee.sh && python scripts/guarantee_table.py`; each run's command "
              "is in its summary.json.",
              "",
+             "## Totals by code revision", ""] + totals(summaries) + ["", "## Each run", "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(row(s)) + " |" for s in summaries]
     args.out.write_text("\n".join(lines) + "\n")
