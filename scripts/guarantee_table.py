@@ -23,8 +23,17 @@ def row(summary: dict) -> list[str]:
     collisions = f"{m['collisions']} (lane changer: {changers})" if changers else str(m["collisions"])
     return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}, seed {summary['seed']}", collisions,
             f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
-            f"{m['success_rate']:.2f}", str(m.get("step_limit_episodes", "-")), f"{m['avg_speed']:.2f}",
+            f"{m['success_rate']:.2f}", _step_limits(m), f"{m['avg_speed']:.2f}",
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
+
+
+def _step_limits(m: dict) -> str:
+    """Step-limit episodes, with how many followed HDV-HDV crashes (runs before that count say nothing)."""
+    n = m.get("step_limit_episodes")
+    if n is None:
+        return "-"
+    after = m.get("step_limit_episodes_after_hdv_crashes")
+    return f"{n} ({after} after HDV crashes)" if n and after is not None else str(n)
 
 
 def totals(summaries: list[dict]) -> list[str]:

@@ -164,6 +164,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     reset_seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
     rec.mode, rec.decisions = mode, []
     speeds, lengths, crashes, successes, hdv, step_limit = [], [], 0, 0, 0, 0
+    blocked = 0  # step-limit episodes with HDVs crashed into each other: their wrecks can block every lane
     types: dict[str, int] = {}
     changers: dict[str, int] = {}  # who was changing lanes at each crash with a vehicle (lane_changer)
     for episode, seed in enumerate(reset_seeds):
@@ -183,6 +184,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         crashes += int(info["crashed"])
         successes += int(info["success"])
         step_limit += int(truncated and not terminated)
+        blocked += int(truncated and not terminated and info["hdv_collisions"] > 0)
         hdv += info["hdv_collisions"]
         kind = classify_collision(env)
         if kind:
@@ -206,6 +208,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         "avg_speed": float(np.mean(speeds)) if speeds else None,
         "success_rate": successes / n, "mean_length": float(np.mean(lengths)),
         "step_limit_episodes": step_limit,
+        "step_limit_episodes_after_hdv_crashes": blocked,
         "hdv_collisions": hdv,
         "decisions": len(d), "interventions": sum(r["intervened"] for r in d),
         "certified": len(certified), **outcome_counts(d),

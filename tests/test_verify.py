@@ -18,7 +18,8 @@ from shieldopt.shield import Shield
 
 SUMMARY_KEYS = {"episodes", "collisions", "collision_rate", "collision_ci95", "avg_speed", "decisions",
                 "interventions", "certified", "violations", "min_margin", "solve_ms_p50", "solve_ms_p99",
-                "outcomes", "backups", "dead_ends", "dead_end_causes", "step_limit_episodes"}
+                "outcomes", "backups", "dead_ends", "dead_end_causes", "step_limit_episodes",
+                "step_limit_episodes_after_hdv_crashes", "collision_lane_changers"}
 
 
 def one_error_line(capsys) -> str:
