@@ -59,3 +59,17 @@ def test_bench_model_prints_json():
         assert result["rollout"][k]["compiled_ms"] > 0 and result["rollout"][k]["vm_ms"] > 0
         assert result["rollout"][k]["compiled_one_change_ms"] > 0
     assert result["snapshot_ms_p50"] > 0
+
+
+def test_bench_sacd_update_prints_json():
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_sacd_update.py"), "--batch-sizes", "8,16",
+                          "--repeats", "12", "--json"], capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout)
+    assert set(result["batch_sizes"]) == {"8", "16"} and result["obs_dim"] > 0
+    for r in result["batch_sizes"].values():
+        assert 0 < r["update_ms_p50"] <= r["update_ms_p90"]
+        assert r["ms_per_env_step_at_default_interval"] == pytest.approx(
+            r["update_ms_p50"] * result["gradient_steps"] / result["update_every"])
+    bad = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_sacd_update.py"), "--batch-sizes", "x"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
