@@ -14,10 +14,15 @@ COLUMNS = ("drivers", "policy", "shield (bounds)", "episodes (verify seed)", "co
            "merge success", "step-limit episodes", "avg speed [m/s]", "interventions / decisions", "code (git)")
 
 
+def shield_label(summary: dict) -> str:
+    """The shield and the bounds it certified for, as the tables name them."""
+    return summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
+
+
 def row(summary: dict) -> list[str]:
     (mode, m), = summary["modes"].items()
     causes = ", ".join(f"{k} {v}" for k, v in sorted(m.get("dead_end_causes", {}).items())) or "-"
-    shield = summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
+    shield = shield_label(summary)
     # who was changing lanes at each crash with a vehicle (runs before this count have none)
     changers = ", ".join(f"{k} {v}" for k, v in sorted(m.get("collision_lane_changers", {}).items()))
     collisions = f"{m['collisions']} (lane changer: {changers})" if changers else str(m["collisions"])
@@ -41,7 +46,7 @@ def totals(summaries: list[dict]) -> list[str]:
     groups: dict[tuple, list[dict]] = {}
     for summary in summaries:
         (mode, m), = summary["modes"].items()
-        shield = summary["shield"] if summary["shield"] == "none" else f"{summary['shield']} ({summary.get('bounds', 'nominal')})"
+        shield = shield_label(summary)
         key = (mode, summary.get("drivers", "nominal"), shield, summary["provenance"]["git"])
         groups.setdefault(key, []).append(m)
     head = ("mode", "drivers", "shield (bounds)", "code (git)", "episodes", "collisions", "refuted / certified",

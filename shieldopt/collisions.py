@@ -11,14 +11,12 @@ CHANGING_DY = 0.3  # [m] off its lane's centre by more than this: changing lanes
 
 def classify_collision(env) -> str | None:
     """"obstacle", "side-swipe", "hit the leader" or "rear-ended"; None if the ego has not crashed."""
-    base = env.unwrapped
-    ego = base.vehicle
+    ego = env.unwrapped.vehicle
     if not ego.crashed:
         return None
-    others = [o for o in base.road.vehicles + base.road.objects if o is not ego]
-    if not others:
+    partner = _partner(env)
+    if partner is None:
         return "unknown"
-    partner = min(others, key=lambda o: np.linalg.norm(o.position - ego.position))
     if isinstance(partner, Obstacle):
         return "obstacle"
     dx, dy = partner.position - ego.position
@@ -36,16 +34,22 @@ def lane_changer(env) -> str | None:
     ego's box is, typically, the family's soft driver of `scripts/family_cut_ins.py`: no plan of the ego's
     escapes it once it is alongside.
     """
-    if classify_collision(env) in (None, "obstacle", "unknown"):
+    ego = env.unwrapped.vehicle
+    partner = _partner(env) if ego.crashed else None
+    if partner is None or isinstance(partner, Obstacle):
         return None
-    base = env.unwrapped
-    ego = base.vehicle
-    others = [v for v in base.road.vehicles if v is not ego]
-    partner = min(others, key=lambda v: np.linalg.norm(v.position - ego.position))
     ego_changing = _changing(ego)
     hdv_changing = _changing(partner)
     return {(True, True): "both", (True, False): "hdv", (False, True): "ego"}.get((hdv_changing, ego_changing),
                                                                                  "neither")
+
+
+def _partner(env):
+    """The object nearest the ego (vehicle or obstacle), or None if the ego is alone."""
+    base = env.unwrapped
+    ego = base.vehicle
+    others = [o for o in base.road.vehicles + base.road.objects if o is not ego]
+    return min(others, key=lambda o: np.linalg.norm(o.position - ego.position)) if others else None
 
 
 def _changing(vehicle) -> bool:

@@ -114,10 +114,9 @@ class MergeEnv(AbstractEnv):
                                       hdv_class=FastMergeHDV if fast else MergeHDV)
         for v in self.road.vehicles[1:]:
             v.retry_stopped_merge = c["retry_stopped_merge"]
+            v.keeps_clear = c["drivers"] == "family-clear"  # draws nothing: the same drivers as "family"
         if c["drivers"] != "nominal":  # drawn after the spawn, so a seed places the same traffic either way
             sample_drivers(self.road.vehicles[1:], self.np_random)
-        for v in self.road.vehicles[1:]:
-            v.keeps_clear = c["drivers"] == "family-clear"  # draws nothing: the same drivers as "family"
         self.ego_start_lane = scenario.lane_number(self.vehicle.lane_index)
         self.policy_steps = 0
 

@@ -183,8 +183,9 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         lengths.append(steps)
         crashes += int(info["crashed"])
         successes += int(info["success"])
-        step_limit += int(truncated and not terminated)
-        blocked += int(truncated and not terminated and info["hdv_collisions"] > 0)
+        limited = truncated and not terminated
+        step_limit += int(limited)
+        blocked += int(limited and info["hdv_collisions"] > 0)
         hdv += info["hdv_collisions"]
         kind = classify_collision(env)
         if kind:

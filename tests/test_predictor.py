@@ -585,30 +585,44 @@ def test_each_branch_names_the_rule_that_made_it():
     assert Predictor(7).snapshot(env).branch_record(1)["worlds"] == ["nominal"]
 
 
+def _egos_lanes(snap, ego) -> set[int]:
+    """The lane numbers of the ego's lane and of every lane its candidates lead to."""
+    return {scenario.lane_number(t[2]) for t in snap.ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
+
+
+def _along_egos_lane(ego, v) -> float:
+    return ego.lane.local_coordinates(v.position)[0]
+
+
+def _nearest_ahead(env, keep):
+    """The nearest vehicle ahead of the ego along its lane, within the perception distance, that `keep`
+    accepts; None if there is none."""
+    base = env.unwrapped
+    ego = base.vehicle
+    s_e = _along_egos_lane(ego, ego)
+    ahead = [v for v in base.road.vehicles if v is not ego and keep(v) and _along_egos_lane(ego, v) >= s_e
+             and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE]
+    return min(ahead, key=lambda v: _along_egos_lane(ego, v)) if ahead else None
+
+
 def test_the_leader_on_each_of_the_egos_lanes_is_always_modelled():
     """However many cars are nearer beside, the nearest one ahead on the ego's lane and on every lane
     its candidates lead to is one of the modelled neighbours (it would otherwise have no terminal
     condition). Hard traffic, with two modelled neighbours so that the rule has to bite."""
-    from shieldopt.snapshot import RoadArrays
     env = shieldopt.make_env("hard", seed=2)
     env.reset()
     predictor = Predictor(7, n_neighbours=2)
     bit = 0
     for _ in range(25):
         snap = predictor.snapshot(env)
-        base = env.unwrapped
-        ego = base.vehicle
-        lanes = {scenario.lane_number(t[2]) for t in snap.ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
-        s_e = ego.lane.local_coordinates(ego.position)[0]
-        for lane in lanes:
-            ahead = [v for v in base.road.vehicles if v is not ego and scenario.lane_number(v.lane_index) == lane
-                     and ego.lane.local_coordinates(v.position)[0] >= s_e
-                     and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE]
-            if ahead:
-                leader = min(ahead, key=lambda v: ego.lane.local_coordinates(v.position)[0])
+        ego = env.unwrapped.vehicle
+        for lane in _egos_lanes(snap, ego):
+            leader = _nearest_ahead(env, lambda v: scenario.lane_number(v.lane_index) == lane)
+            if leader is not None:
                 assert any(v is leader for v in snap.neighbours)
-                nearest = sorted((v for v in base.road.vehicles if v is not ego),
-                                 key=lambda v: abs(ego.lane.local_coordinates(v.position)[0] - s_e))[:2]
+                s_e = _along_egos_lane(ego, ego)
+                nearest = sorted((v for v in env.unwrapped.road.vehicles if v is not ego),
+                                 key=lambda v: abs(_along_egos_lane(ego, v) - s_e))[:2]
                 bit += not any(v is leader for v in nearest)
         _, _, terminated, truncated, _ = env.step(1)
         if terminated or truncated:
@@ -627,17 +641,10 @@ def test_the_nearest_car_changing_onto_each_of_the_egos_lanes_is_modelled():
     checked = 0
     for _ in range(200):
         snap = predictor.snapshot(env)
-        base = env.unwrapped
-        ego = base.vehicle
-        lanes = {scenario.lane_number(t[2]) for t in snap.ego_targets.values()} | {scenario.lane_number(ego.lane_index)}
-        s_e = ego.lane.local_coordinates(ego.position)[0]
-        for lane in lanes:
-            onto = [v for v in base.road.vehicles if v is not ego
-                    and scenario.lane_number(v.target_lane_index) == lane != scenario.lane_number(v.lane_index)
-                    and ego.lane.local_coordinates(v.position)[0] >= s_e
-                    and np.linalg.norm(v.position - ego.position) < base.PERCEPTION_DISTANCE]
-            if onto:
-                nearest = min(onto, key=lambda v: ego.lane.local_coordinates(v.position)[0])
+        for lane in _egos_lanes(snap, env.unwrapped.vehicle):
+            nearest = _nearest_ahead(env, lambda v: scenario.lane_number(v.target_lane_index) == lane
+                                     != scenario.lane_number(v.lane_index))
+            if nearest is not None:
                 assert any(v is nearest for v in snap.neighbours)
                 checked += 1
         _, _, terminated, truncated, _ = env.step(1)
