@@ -27,9 +27,16 @@ def row(summary: dict) -> list[str]:
     changers = ", ".join(f"{k} {v}" for k, v in sorted(m.get("collision_lane_changers", {}).items()))
     collisions = f"{m['collisions']} (lane changer: {changers})" if changers else str(m["collisions"])
     return [summary.get("drivers", "nominal"), summary["policy"], shield, f"{m['episodes']} {mode}, seed {summary['seed']}", collisions,
-            f"{m['violations']} / {m['certified']}", f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
+            _refuted(summary, m), f"{m.get('dead_ends', 0)} ({causes})", str(m.get("backups", 0)),
             f"{m['success_rate']:.2f}", _step_limits(m), f"{m['avg_speed']:.2f}",
             f"{m['interventions']} / {m['decisions']}", summary["provenance"]["git"]]
+
+
+def _refuted(summary: dict, m: dict) -> str:
+    """Refuted of certified, or that a RECHECK=0 run did not re-check."""
+    if not summary.get("rechecked", True):
+        return f"not re-checked / {m['certified']}"
+    return f"{m['violations']} / {m['certified']}"
 
 
 def _step_limits(m: dict) -> str:
@@ -48,14 +55,17 @@ def totals(summaries: list[dict]) -> list[str]:
         (mode, m), = summary["modes"].items()
         shield = shield_label(summary)
         key = (mode, summary.get("drivers", "nominal"), shield, summary["provenance"]["git"])
-        groups.setdefault(key, []).append(m)
-    head = ("mode", "drivers", "shield (bounds)", "code (git)", "episodes", "collisions", "refuted / certified",
+        groups.setdefault(key, []).append(dict(m, rechecked=summary.get("rechecked", True)))
+    head = ("mode", "drivers", "shield (bounds)", "code (git)", "episodes", "collisions", "episodes re-checked",
+            "refuted / certified (re-checked runs)",
             "dead ends", "step-limit episodes")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for (mode, drivers, shield, git), ms in groups.items():
         lines.append("| " + " | ".join([mode, drivers, shield, git, str(sum(m["episodes"] for m in ms)),
                                         str(sum(m["collisions"] for m in ms)),
-                                        f"{sum(m['violations'] for m in ms)} / {sum(m['certified'] for m in ms)}",
+                                        str(sum(m["episodes"] for m in ms if m["rechecked"])),
+                                        f"{sum(m['violations'] for m in ms if m['rechecked'])} / "
+                                        f"{sum(m['certified'] for m in ms if m['rechecked'])}",
                                         str(sum(m.get("dead_ends", 0) for m in ms)),
                                         str(sum(m.get("step_limit_episodes", 0) for m in ms))]) + " |")
     return lines
@@ -78,7 +88,7 @@ def main(argv=None) -> int:
              "",
              "The shield's bounds say whom its certificates hold for: `family`, every driver in SPEC §6.3's "
              "box (the default since issue 17), or `nominal`, highway-env's default driver (the shield "
-             "before it). Every certificate re-checked against highway-env's vehicle logic from a copy of the state "
+             "before it). Unless a row says not re-checked (a `RECHECK=0` run), every certificate is re-checked against highway-env's vehicle logic from a copy of the state "
              "(with family drivers, the copy keeps each HDV's sampled parameters). Made by "
              "`bash scripts/shield_guarantee.sh && python scripts/guarantee_table.py`; each run's command "
              "is in its summary.json.",

@@ -6,8 +6,11 @@
 # stream), SHIELDS (default optimisation; also heuristic, none), BOUNDS (whom the shield's certificates
 # hold for, default family; also nominal, highway-env's driver), DRIVERS (default nominal family), POLICIES
 # and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/, another seed's to ..._seedS/).
+# RECHECK=0 skips the re-check (the shield's own outcomes only: collisions, dead ends, speed; no refutations).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+recheck=()
+[ "${RECHECK:-1}" = 0 ] && recheck=(--no-recheck)
 for shield in ${SHIELDS:-optimisation}; do
   for bounds in ${BOUNDS:-family}; do
     label="${shield}-${bounds}"
@@ -20,7 +23,7 @@ for shield in ${SHIELDS:-optimisation}; do
         [ "${SEED:-13}" = 13 ] || out="${out}_seed${SEED}"  # another seed's episodes: rows of their own
         "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode "$mode" --episodes "${EPISODES:-100}" \
           --seed "${SEED:-13}" --policy "$policy" --shield "$shield" --bounds "$bounds" --drivers "$drivers" \
-          --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
+          "${recheck[@]}" --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
         rm -f "$out/certificates.jsonl"  # ~10 MB a run; the command remakes it
         echo "done ${label} ${drivers} ${policy} ${mode}"
       done
