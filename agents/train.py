@@ -41,7 +41,7 @@ import torch
 import shieldopt
 from shieldopt import seeds as seed_streams
 from shieldopt.io import atomic_write_json, atomic_write_text
-from shieldopt.scenario import BOUND_KINDS
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS
 
 from agents import checkpoint
 from agents.acktr import ACKTR, ACKTRConfig
@@ -61,7 +61,7 @@ class TrainConfig:
     algo: str = "sacd"
     shield: str = "optimisation"  # shield during training and evaluation
     horizon: int = 7  # T_n of the shield
-    bounds: str = "family"  # the shield's `drivers` setting: the driver family's box, or the nominal driver
+    bounds: str = DEFAULT_BOUNDS  # the shield's `drivers` setting: the driver family's box, or the nominal driver
     mode: str = "easy"
     steps: int = 100_000  # env steps, all workers together
     seed: int = 0
@@ -494,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", default="sacd", help="sacd | ppo | a2c | acktr")
     p.add_argument("--shield", default="optimisation", help="none | heuristic | optimisation")
     p.add_argument("--horizon", type=int, default=7, help="shield horizon T_n")
-    p.add_argument("--bounds", default="family", help="whom the shield's certificates hold for: family | nominal")
+    p.add_argument("--bounds", default=DEFAULT_BOUNDS, help=f"whom the shield's certificates hold for: {' | '.join(BOUND_KINDS)}")
     p.add_argument("--mode", default="easy", help="easy | medium | hard")
     p.add_argument("--steps", type=int, default=100_000, help="env steps")
     p.add_argument("--seed", type=int, default=0)

@@ -31,6 +31,7 @@ import gymnasium
 import numpy as np
 
 from shieldopt import seeds as seed_streams
+from shieldopt.scenario import DEFAULT_BOUNDS
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,7 @@ class EnvSpec:
     mode: str
     shield: str = "none"  # none | heuristic | optimisation
     horizon: int = 7
-    bounds: str = "family"  # the shield's `drivers` setting: whom its certificates hold for
+    bounds: str = DEFAULT_BOUNDS  # the shield's `drivers` setting: whom its certificates hold for
 
     def make(self) -> gymnasium.Env:
         import shieldopt

@@ -20,14 +20,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import shieldopt  # noqa: E402
-from shieldopt.scenario import BOUND_KINDS  # noqa: E402
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS  # noqa: E402
 from shieldopt.shield import Shield  # noqa: E402
 from shieldopt.wrapper import ShieldWrapper  # noqa: E402
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--drivers", choices=list(BOUND_KINDS), default="family", help="the shield's bounds")
+    parser.add_argument("--drivers", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS, help="the shield's bounds")
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--top", type=int, default=30)
     args = parser.parse_args(argv)

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from shieldopt.scenario import BOUND_KINDS, DRIVER_KINDS, MODES
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS, MODES
 
 
 class _Parser(argparse.ArgumentParser):
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--drivers", choices=list(DRIVER_KINDS), default="nominal",
                         help="the HDVs' parameters: highway-env's (nominal) or drawn per vehicle from the "
                              "family of SPEC §6.3 (default: nominal)")
-    verify.add_argument("--bounds", choices=list(BOUND_KINDS), default="family",
+    verify.add_argument("--bounds", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS,
                         help="whom the shield's certificates hold for: every driver in the family's box, "
                              "or highway-env's nominal driver (default: family)")
     verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|idle|random|faster|PATH",

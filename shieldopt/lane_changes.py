@@ -30,6 +30,9 @@ BRANCH_RULES = {
     "may_stay": "a predicted change still to be decided: in the branch it stays",
     "second_change": "after its predicted change, a further one towards the ego (possible_second_change)",
 }
+# The rules whose change is a MOBIL decision still to be taken, which a keeps-clear driver takes only
+# when clear of the ego (physics.refuses_change); the others go on with, or undo, one already taken.
+FRESH_DECISION_RULES = frozenset({"criterion_may_pass", "speed_flips", "second_change"})
 
 
 def kept_firings(arrays: RoadArrays, vehicle, dt: float, n_steps: int) -> list[int]:

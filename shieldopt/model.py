@@ -42,7 +42,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from shieldopt import physics, scenario
 from shieldopt.compiled import compile_functions
-from shieldopt.physics import OWN_STANDSTILL, DriverBounds
+from shieldopt.physics import OWN_STANDSTILL, SYMBOLIC, DriverBounds, refuses_change
 
 # highway-env's controller and IDM constants, read from the installed classes.
 KP_A = ControlledVehicle.KP_A
@@ -61,6 +61,11 @@ VEHICLE_WIDTH = Vehicle.WIDTH
 LANE_MARGIN = 1.0  # [m] `on_lane(margin=1)` in neighbour searches
 LATERAL_MARGIN = 0.5  # [m] default of the shield's lateral_margin: gaps count while the boxes are this near in y
 BIG = 1e9  # [m] a distance that stands for none
+# The keeps-clear rule in the model (DriverBounds.keeps_clear): a change the ego refuses, alongside, waits.
+# The model refuses only where it is sure highway-env's driver would: the ego's centre this far inside
+# the reach of the target lane's neighbour search, and the gap this far inside the refused range [m].
+KEEP_CLEAR_LANE_MARGIN = 0.5
+KEEP_CLEAR_GAP_MARGIN = 0.25
 
 # Route ids: the upper through lane, the lower through lane, the ramp (straight, sine, merge lane).
 UPPER, LOWER, RAMP = 0, 1, 2
@@ -71,8 +76,11 @@ UPPER, LOWER, RAMP = 0, 1, 2
 # `upper`: with driver bounds (ModelSpec.bounds), 1 in the upper world's roll-outs, where every car's
 # IDM is at its upper bound over the box, 0 in the lower world's (`driver_idm`); each world has its
 # own compiled roll-out, and the predictor sends each column to its world's. Unused without bounds.
+# `keeps_clear`: 1 where the change at switch_step is a fresh MOBIL decision of a keeps-clear driver
+# (DriverBounds.keeps_clear), which waits while the ego is alongside (build_step). Unused otherwise.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
-                    "present", "crashed", "origin_standstill", "first_route", "first_standstill", "upper")
+                    "present", "crashed", "origin_standstill", "first_route", "first_standstill", "upper",
+                    "keeps_clear")
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
@@ -453,11 +461,15 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
     Without `second_changes`, it ignores `first_route` and `first_standstill`: the
     same results wherever every first_route equals its origin_route, for less work. With driver
     bounds, `upper` builds the upper world's step, else the lower world's (driver_idm).
+    With keeps-clear bounds (`keeps_clear_model`), s ends with one more entry per neighbour: 1 once
+    its change has started (it starts at the first step from switch_step at which the ego is not
+    alongside on the target lane, physics.refuses_change).
     """
     n, dt = spec.n_neighbours, spec.dt
     n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
     n_p = param_size(n)
-    s_sym = ca.SX.sym("s", 4 * (n + 1) + 4 * n)
+    keeps_clear = keeps_clear_model(spec)
+    s_sym = ca.SX.sym("s", state_size(spec))
     p_sym = ca.SX.sym("p", n_p)
     u_m, m = ca.SX.sym("u_m"), ca.SX.sym("m")
 
@@ -482,9 +494,19 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
     x, y, psi, v = _bicycle(ego, trig[0], _steering_tan(g, *ego, ego_route), acc_e, dt)
     new_states = [(x, y, psi, ca.fmax(v, 0.0))]  # MergeEgo brakes to a stop, never reverses
     idm_world = driver_idm(spec, g, upper)
+    started_flags = []
     for i in range(n):
         me, q, idm = states[1 + i], nb[i], idm_world
-        target = ca.if_else(m >= q["switch_step"], q["target_route"], q["origin_route"])
+        started = m >= q["switch_step"]
+        if keeps_clear:  # the change waits while the ego, on the target lane, is alongside
+            ego_on_target = (ca.fabs(ego[1] - _route_centre_y(g, ego[0], q["target_route"]))
+                             < g.on_lane_reach - KEEP_CLEAR_LANE_MARGIN)
+            refused = ca.logic_and(ca.logic_and(q["keeps_clear"] > 0.5, ego_on_target),
+                                   refuses_change(SYMBOLIC, ego[0] - me[0], q["length"], VEHICLE_LENGTH,
+                                                  KEEP_CLEAR_GAP_MARGIN))
+            started = ca.logic_or(s_sym[e0 + 4 * n + i] > 0.5, ca.logic_and(started, ca.logic_not(refused)))
+            started_flags.append(ca.if_else(started, 1.0, 0.0))
+        target = ca.if_else(started, q["target_route"], q["origin_route"])
         c_me, s_me = trig[1 + i]
         # IDM's `projected` relative speeds, v·cos(ψ − ψ_me), by the angle-difference identity.
         along = [st[3] * (c * c_me + sn * s_me) for st, (c, sn) in zip(states, trig)]
@@ -514,7 +536,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
         nearer_target = _pick(q["target_route"], *own) <= _pick(q["origin_route"], *own)
         acc_origin = idm(me, v0, *origin_leader, standstill=q["origin_standstill"])
         acc_change = ca.if_else(nearer_target, acc_target, ca.fmin(acc_target, acc_origin))
-        acc = ca.if_else(m >= q["switch_step"], acc_change, acc_keep)
+        acc = ca.if_else(started, acc_change, acc_keep)
         acc = _clip(acc, -IDM_ACC_MAX, IDM_ACC_MAX)
         tan_delta = _steering_tan(g, *me, target)
         crashed = q["crashed"] > 0.5  # Vehicle.clip_actions: a crashed vehicle brakes, straight
@@ -539,7 +561,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
     half = g.obstacle_length / 2
     row_gap.append(_obstacle_gap(ego, ego_velocity, obs_x, obs_y, half, spec.lateral_margin, dt))
     row_clear.append(_swept_gap(obs_y - ego[1], 0.0 - ego_velocity[1], ey_e + half, dt))
-    s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext])
+    s_next = ca.vertcat(*[c for st in new_states for c in st], *[c for ext in new_externals for c in ext],
+                        *started_flags)
     return ca.Function(("step" if second_changes else "step_one_change") + ("_upper" if upper else ""),
                        [s_sym, p_sym, u_m, m],
                        [ca.densify(o) for o in (s_next, ca.vertcat(*row_gap), ca.vertcat(*row_clear), acc_e)],
@@ -586,6 +609,18 @@ def build_final(spec: ModelSpec, g: Geometry) -> ca.Function:
                        {"cse": True})
 
 
+def keeps_clear_model(spec: ModelSpec) -> bool:
+    """Whether the roll-out applies the keeps-clear rule (the bounds' drivers keep clear)."""
+    return spec.bounds is not None and spec.bounds.keeps_clear and spec.n_neighbours > 0
+
+
+def state_size(spec: ModelSpec) -> int:
+    """Entries of build_step's state s: the vehicles', the unmodelled leaders', and with the
+    keeps-clear rule each neighbour's started flag."""
+    n = spec.n_neighbours
+    return 4 * (n + 1) + 4 * n + (n if keeps_clear_model(spec) else 0)
+
+
 def external_indices(n: int) -> list[int]:
     """Where in p each unmodelled leader's starting [x, speed] sits, in the step state's order."""
     n_nb, n_slot = len(NEIGHBOUR_PARAMS), slot_size(n)
@@ -618,6 +653,8 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: 
     nz = 4 * (n + 1)
     z0, p, u = ca.MX.sym("z0", nz), ca.MX.sym("p", param_size(n)), ca.MX.sym("u", T)
     s = ca.vertcat(z0, p[external_indices(n)]) if n else z0
+    if keeps_clear_model(spec):
+        s = ca.vertcat(s, ca.DM.zeros(n))  # no change has started
     traj, gaps, dys, a_ego = [z0], [], [], []
     for m in range(M):
         s, gap, dy, acc = step(s, p, u[m // spec.steps_per_action], m)

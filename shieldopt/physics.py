@@ -9,7 +9,9 @@ of it is `shieldopt.recheck`, which runs highway-env's own code.
 
 * `idm`: `IDMVehicle.acceleration` for one driver;
 * `idm_bounds`: the lowest and the highest IDM acceleration over every driver
-  whose parameters lie in a `DriverBounds` box (SPEC §6.3), by interval arithmetic.
+  whose parameters lie in a `DriverBounds` box (SPEC §6.3), by interval arithmetic;
+* `refuses_change`: the keeps-clear rule, MOBIL refusing a change that leaves its new
+  leader or follower within KEEP_CLEAR_GAP, bumper to bumper (`traffic.MergeHDV`).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ NOT_ZERO = 1e-2  # highway_env.utils.not_zero's epsilon
 IDM_DELTA = IDMVehicle.DELTA
 # Where a standstill distance is a driver's own (a `DriverBounds` box's range), not a fixed one.
 OWN_STANDSTILL = -1.0
+KEEP_CLEAR_GAP = 1.0  # [m] the bumper gap a keeps-clear driver leaves to its new leader and follower
 
 
 class _Numeric:
@@ -75,14 +78,20 @@ class DriverBounds:
     lane_change_max_braking_imposed: tuple[float, float]  # MOBIL's safety limit [m/s²]
     lane_change_delay: tuple[float, float]  # time between MOBIL evaluations [s]
     target_speed: tuple[float, float]  # desired speed, before the lane's speed limit caps it [m/s]
+    # Whether every driver also keeps clear (`refuses_change`): the family-clear drivers' box.
+    keeps_clear: bool = False
 
     @classmethod
     def of(cls, family: dict) -> "DriverBounds":
         """From a table of highway-env attribute names to ranges (`traffic.DRIVER_FAMILY`)."""
         return cls(**{name.lower(): (float(lo), float(hi)) for name, (lo, hi) in family.items()})
 
+    def ranges(self) -> dict[str, tuple[float, float]]:
+        """The parameter ranges, by name (everything but `keeps_clear`)."""
+        return {name: r for name, r in asdict(self).items() if name != "keeps_clear"}
+
     def __post_init__(self) -> None:
-        for name, (lo, hi) in asdict(self).items():
+        for name, (lo, hi) in self.ranges().items():
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"driver bounds: bad range for {name}: ({lo}, {hi})")
         if self.comfort_acc_max[0] <= 0 or self.comfort_acc_min[1] >= 0 or self.target_speed[0] <= 0:
@@ -91,10 +100,10 @@ class DriverBounds:
     def contains(self, vehicle) -> bool:
         """Whether a highway-env vehicle's own parameters lie in the box (for tests and reports)."""
         return all(lo <= float(getattr(vehicle, name.upper() if name != "target_speed" else name)) <= hi
-                   for name, (lo, hi) in asdict(self).items())
+                   for name, (lo, hi) in self.ranges().items())
 
     def to_dict(self) -> dict:
-        return {name: list(r) for name, r in asdict(self).items()}
+        return {**{name: list(r) for name, r in self.ranges().items()}, "keeps_clear": self.keeps_clear}
 
 
 def not_zero(ops, v):
@@ -178,6 +187,14 @@ def idm_bounds(ops, box: DriverBounds, speed_limit: float, v, d, v_front, has_le
                 lowest = value if lowest is None else ops.fmin(lowest, value)
         lowest = ops.if_else(has_leader, lowest, free_lowest)
     return (lowest, highest) if side is None else (lowest if side == 0 else highest)
+
+
+def refuses_change(ops, along, length: float, other_length, margin: float = 0.0):
+    """Whether a keeps-clear driver of `length` refuses a lane change that puts another vehicle `along`
+    metres ahead of it (negative: behind), centre to centre along the new lane: the bumper gap
+    would be KEEP_CLEAR_GAP or less. `margin` [m] narrows the refusal: the model refuses only
+    where a position it knows within `margin` makes the change impossible."""
+    return ops.fabs(along) <= (length + other_length) / 2 + KEEP_CLEAR_GAP - margin
 
 
 def largest_desired_gap(box: DriverBounds, v: float, dv: float) -> float:

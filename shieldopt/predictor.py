@@ -21,7 +21,8 @@ from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NE
                              param_size, second_change_columns,
                              slot_size, split_rollouts)
 from shieldopt.physics import OWN_STANDSTILL, DriverBounds
-from shieldopt.lane_changes import branch_change, lane_change_conflict, mobil_alternatives, predicted_target_lane
+from shieldopt.lane_changes import (FRESH_DECISION_RULES, branch_change, lane_change_conflict, mobil_alternatives,
+                                    predicted_target_lane)
 from shieldopt.snapshot import RoadArrays, along_lane, centre_y, changing_lanes, is_kind, reachable_from
 from shieldopt.traffic import MERGE_STANDSTILL_DISTANCE, MergeHDV
 
@@ -294,7 +295,8 @@ class Predictor:
             z0[4 * (j + 1):4 * (j + 2)] = (v.position[0], v.position[1], v.heading, v.speed)
             target_lane, switch = predicted[id(v)]
             block = params[base_p:base_p + n_nb + 2 * n_slot]
-            self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch)
+            self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, target_lane, switch,
+                                 fresh=not changing_lanes(v))
             modelled.append((j, base_p, v, i, target_lane, switch))
         if obstacle is not None:
             obstacle_entries = (obstacle.position[0], obstacle.position[1], 1.0)
@@ -328,10 +330,11 @@ class Predictor:
             if not changes or signature == unless:
                 return None, [], signature
             b = params.copy()
-            for j, base_p, v, i, (lane, step, origin, _) in changes:
+            for j, base_p, v, i, (lane, step, origin, rule) in changes:
                 block = b[base_p:base_p + n_nb + 2 * n_slot]
                 block[:] = 0.0
-                self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin)
+                self._fill_neighbour(block, v, arrays, i, ego_i, slot_of, lane, step, origin,
+                                     fresh=rule in FRESH_DECISION_RULES)
             return b, [j for j, *_ in changes], signature
 
         digest = hashlib.sha256(z0.tobytes() + params.tobytes()).hexdigest()[:16]
@@ -370,10 +373,12 @@ class Predictor:
         hi = x0 + vt + 0.5 * a_up * t2
         return lo, hi, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t
 
-    def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None) -> None:
+    def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None,
+                        fresh: bool = False) -> None:
         """Write one neighbour's parameters: its targets, and its leaders on both lanes (not the ego).
 
-        `origin_lane` (default: v's lane) is the lane it changes off at `switch`.
+        `origin_lane` (default: v's lane) is the lane it changes off at `switch`; `fresh`: the change is
+        a MOBIL decision still to be taken, which a keeps-clear driver delays while the ego is alongside.
         """
         n, n_nb, n_slot = self.n_neighbours, len(NEIGHBOUR_PARAMS), slot_size(self.n_neighbours)
         origin_lane = v.lane_index if origin_lane is None else origin_lane
@@ -385,7 +390,8 @@ class Predictor:
         # With driver bounds the model takes the box's desired speeds: no HDV's own is written.
         block[:n_nb] = (v.target_speed if self.bounds is None else 0.0, origin, target, switch, v.LENGTH, 1.0,
                         float(v.crashed), self._standstill_off(v, changing_off), first,
-                        self._standstill_off(v, leaving_first), 0.0)
+                        self._standstill_off(v, leaving_first), 0.0,
+                        float(fresh and self.bounds is not None and self.bounds.keeps_clear))
         for r, route in enumerate((origin, target)):
             front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]

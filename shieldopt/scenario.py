@@ -17,8 +17,12 @@ MODES: dict[str, tuple[int, int]] = {
 # HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3); "family-clear": the family's
 # parameters, and MOBIL also refuses a change whose new leader or follower it would overlap (traffic.MergeHDV).
 DRIVER_KINDS = ("nominal", "family", "family-clear")
-# Whom a shield's certificates hold for (ShieldSettings.drivers): every driver of the family's box, or the nominal one.
-BOUND_KINDS = ("family", "nominal")
+# Whom a shield's certificates hold for (ShieldSettings.drivers): every driver of the family's box, those of
+# them that keep clear (the drivers of "family-clear"), or the nominal one.
+BOUND_KINDS = ("family", "family-clear", "nominal")
+# The default: the whole box admits drivers that change lanes onto the ego side by side, which no plan
+# escapes (results/shield/family_cut_ins.md); the claim is for those of them that keep clear.
+DEFAULT_BOUNDS = "family-clear"
 
 # Road segments along x: before, converging, merge, after [m]. 480 m in all.
 SEGMENT_LENGTHS = (150.0, 80.0, 80.0, 170.0)

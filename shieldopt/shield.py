@@ -47,7 +47,8 @@ from shieldopt.traffic import DRIVER_FAMILY
 
 KINDS = ("heuristic", "optimisation")
 # The shield's `drivers` setting: the box of driver parameters its predictions bound (None: read each HDV's own).
-DRIVER_BOUNDS = {"family": DriverBounds.of(DRIVER_FAMILY), "nominal": None}
+DRIVER_BOUNDS = {"family": DriverBounds.of(DRIVER_FAMILY),
+                 "family-clear": replace(DriverBounds.of(DRIVER_FAMILY), keeps_clear=True), "nominal": None}
 assert tuple(DRIVER_BOUNDS) == scenario.BOUND_KINDS
 ACTIONS = tuple(scenario.ACTIONS)
 # [m] A dead end's vehicle whose position differs from every branch of the plan's prediction by
@@ -77,9 +78,10 @@ class ShieldSettings:
     osqp_max_iter: int = 400
     osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
     # The human drivers a certificate holds for (SPEC §6.3): "family", every driver whose IDM/MOBIL
-    # parameters lie in traffic.DRIVER_FAMILY's box, no HDV's own parameters read; or "nominal",
+    # parameters lie in traffic.DRIVER_FAMILY's box, no HDV's own parameters read; "family-clear"
+    # (the default), those of them that also keep clear (physics.refuses_change); or "nominal",
     # highway-env's default driver, each HDV's own parameters read.
-    drivers: str = "family"
+    drivers: str = scenario.DEFAULT_BOUNDS
 
     def __post_init__(self) -> None:
         checks = {

@@ -28,9 +28,9 @@ from highway_env.vehicle.controller import MDPVehicle
 
 from shieldopt import scenario
 from shieldopt.fastsim import FastControlledVehicle, FastIDMVehicle
+from shieldopt.physics import NUMERIC, refuses_change
 
 MERGE_STANDSTILL_DISTANCE = MDPVehicle.LENGTH + 1.0  # [m] centre to centre: a 1 m bumper gap
-KEEP_CLEAR_GAP = 1.0  # [m] the bumper gap a keeps_clear driver leaves to its new leader and follower
 
 
 class MergeHDV(IDMVehicle):
@@ -50,8 +50,9 @@ class MergeHDV(IDMVehicle):
     def clear_of(self, lane_index) -> bool:
         """Whether the new leader and follower on `lane_index` are more than KEEP_CLEAR_GAP away, bumper to bumper."""
         lane = self.road.network.get_lane(lane_index)
-        return all(other is None or abs(self.lane_distance_to(other, lane)) > (self.LENGTH + other.LENGTH) / 2
-                   + KEEP_CLEAR_GAP for other in self.road.neighbour_vehicles(self, lane_index))
+        return not any(other is not None and refuses_change(NUMERIC, self.lane_distance_to(other, lane), self.LENGTH,
+                                                            other.LENGTH)
+                       for other in self.road.neighbour_vehicles(self, lane_index))
 
     def change_lane_policy(self) -> None:
         super().change_lane_policy()

@@ -23,7 +23,7 @@ from shieldopt.io import atomic_write_json, publish
 from shieldopt.policy import MLPPolicy
 from shieldopt.provenance import provenance
 from shieldopt.recheck import DEFAULT_TOLERANCE, LATERAL_TOLERANCE, RELATIVE_TOLERANCE, recheck
-from shieldopt.scenario import BOUND_KINDS, DRIVER_KINDS, MODES
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS, MODES
 from shieldopt.shield import Shield
 from shieldopt.stats import wilson_interval
 from shieldopt.wrapper import ShieldWrapper
@@ -50,7 +50,7 @@ class VerifyConfig:
     recheck: bool = True
     tolerance: float = DEFAULT_TOLERANCE  # [m]
     drivers: str = "nominal"  # the HDVs' parameters: highway-env's, or drawn from the family (SPEC §6.3)
-    bounds: str = "family"  # the shield's `drivers` setting: whom its certificates hold for
+    bounds: str = DEFAULT_BOUNDS  # the shield's `drivers` setting: whom its certificates hold for
 
     def __post_init__(self) -> None:
         bad_modes = [m for m in self.modes if m not in MODES]

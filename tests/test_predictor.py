@@ -7,15 +7,17 @@ import numpy as np
 import pytest
 
 import shieldopt
-from shieldopt import scenario
+from shieldopt import physics, scenario
 from shieldopt.fidelity import collect, table
 from shieldopt.compiled import compile_functions
-from shieldopt.model import (EGO_PARAMS, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
+from shieldopt.model import (EGO_PARAMS, KEEP_CLEAR_GAP_MARGIN, LOWER, NEIGHBOUR_PARAMS, RAMP, UPPER, Geometry, ModelSpec, build_final,
                              VEHICLE_LENGTH, build_rollout, build_sensitivity, build_step, mapped,
                              second_change_columns, slot_size, split_rollouts)
+from shieldopt.physics import KEEP_CLEAR_GAP, NUMERIC, SYMBOLIC
 from shieldopt.predictor import Predictor, StateError, speed_index
 from shieldopt.recheck import simulate_plan
 from shieldopt.lane_changes import BRANCH_RULES, mobil_firings, possible_cut_ins, predicted_target_lane
+from shieldopt.shield import DRIVER_BOUNDS
 from shieldopt.snapshot import RoadArrays, along_lane, reachable_from
 from shieldopt.traffic import MergeHDV
 
@@ -651,3 +653,49 @@ def test_the_nearest_car_changing_onto_each_of_the_egos_lanes_is_modelled():
         if terminated or truncated:
             env.reset()
     assert checked > 0  # some car was changing onto one of the ego's lanes ahead
+
+
+def _upper_branch_roll_out(predictor, snap, action=1):
+    """The upper world's roll-out of the first version of the cut-in branch for `action` (no correction)."""
+    p = snap.branch(snap.leaves_route(action))[0].copy()
+    p[0], p[1] = snap.ego_targets[action][:2]
+    return predictor._rollouts(snap.z0, snap.upper_world(p)[:, None], np.zeros((predictor.spec.horizon, 1)))[0]
+
+
+def test_a_keeps_clear_driver_waits_to_cut_in_until_clear_of_the_ego(empty_env):
+    # A faster car beside the ego, 4 m ahead centre to centre: the box holds soft drivers whose MOBIL
+    # would change onto the ego's lane now (results/shield/family_cut_ins.md). With family bounds
+    # the branch's change starts at its firing, into the ego's side; with family-clear bounds it
+    # waits until the car (in the upper world, pulling ahead) is more than a length and
+    # KEEP_CLEAR_GAP ahead, then goes on.
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 100.0, 15.0)
+    car = place(env, ("b", "c", 0), 104.0, 21.0, target_speed=21.0)
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    car.timer = car.LANE_CHANGE_DELAY - 1.5 * dt  # fires at step 2 (with bounds, the box's shortest delay: at once)
+    rolls = {}
+    for bounds in ("family", "family-clear"):
+        predictor = Predictor(7, bounds=DRIVER_BOUNDS[bounds])
+        snap = predictor.snapshot(env)
+        change = neighbour_params(snap, car, snap.branch(False)[0])
+        assert (change["target_route"], change["keeps_clear"]) == (LOWER, float(bounds == "family-clear"))
+        rolls[bounds] = _upper_branch_roll_out(predictor, snap)
+    j = 1 + snap.neighbours.index(car)
+    ys = {b: r.traj[j, 1] for b, r in rolls.items()}  # the car's y; the ego's lane is at y = 4
+    ahead = rolls["family-clear"].traj[j, 0] - rolls["family-clear"].traj[0, 0]
+    alongside = np.abs(ahead) <= VEHICLE_LENGTH + KEEP_CLEAR_GAP - KEEP_CLEAR_GAP_MARGIN
+    first_clear = int(np.argmin(alongside))
+    assert 2 < first_clear < predictor.spec.n_steps - 3  # alongside at the firing, clear within the horizon
+    assert not alongside[first_clear:].any()
+    assert ys["family"][first_clear] > 0.05  # the whole box's driver is turning into the ego by then
+    assert np.all(np.abs(ys["family-clear"][:first_clear + 1]) < 1e-9)  # the keeps-clear one has waited
+    assert ys["family-clear"][-1] > 0.05  # and then changes
+
+
+def test_the_keeps_clear_rule_is_the_same_in_the_model_and_in_traffic():
+    # physics.refuses_change serves MergeHDV.clear_of (numeric) and the roll-out (symbolic).
+    along = ca.SX.sym("along")
+    symbolic = ca.Function("refuses", [along], [physics.refuses_change(SYMBOLIC, along, 5.0, 5.0, 0.25)])
+    for d in np.linspace(-8.0, 8.0, 321):
+        assert bool(float(symbolic(d))) == physics.refuses_change(NUMERIC, d, 5.0, 5.0, 0.25)
+        assert physics.refuses_change(NUMERIC, d, 5.0, 5.0) == (abs(d) <= 5.0 + KEEP_CLEAR_GAP)
