@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -46,9 +47,8 @@ class Snapshot:
     digest: str  # hash of the inputs, for certificates
     ego_route: int  # the route the ego is on
     # Vehicles near the ego's lanes that the model leaves out: where each could be, per simulation
-    # step, under any acceleration IDM can command. (lo, hi, half-extent, speed lo, speed hi):
-    # x bounds (n_u, M), (n_u, M), (n_u,), speed bounds (n_u, M), (n_u, M).
-    unmodelled: tuple | None = None
+    # step, under any acceleration IDM can command (Predictor.unmodelled_envelope).
+    unmodelled: UnmodelledEnvelope | None = None
     # The cut-in branches, built on first use: the nominal path needs the proposed action's alone.
     # (ego_leaves, late, unless) -> (params or None, slots of the neighbours it changes, the changes)
     branch_builder: object = None
@@ -181,18 +181,33 @@ def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
     return (0.0, 0.0, 0.0) if k is None else (1.0, arrays.x[k], arrays.speed[k])
 
 
-def unmodelled_gaps(ego_traj: np.ndarray, envelope, dt: float) -> np.ndarray:
+class UnmodelledEnvelope(NamedTuple):
+    """Where each vehicle near the ego's lanes that the model leaves out could be, per simulation step."""
+
+    lo: np.ndarray  # (n_u, M) its lowest x [m]
+    hi: np.ndarray  # (n_u, M) its highest x [m]
+    half: np.ndarray  # (n_u,) half its widest extent at any heading [m]
+    v_lo: np.ndarray  # (n_u, M) its lowest speed [m/s]
+    v_hi: np.ndarray  # (n_u, M) its highest speed [m/s]
+    y: np.ndarray  # (n_u,) its y at the start [m]
+    drift: np.ndarray  # (n_u, M) the farthest it can have moved in y: the farthest it can have driven [m]
+
+
+def unmodelled_gaps(ego_traj: np.ndarray, envelope: UnmodelledEnvelope | None, dt: float,
+                    lateral_margin: float = LATERAL_MARGIN) -> np.ndarray:
     """(K, M): per roll-out and simulation step, a lower bound on the gap to any unmodelled
     vehicle (inf if there is none); `ego_traj` (K, 4, M+1): the roll-outs' ego trajectories.
 
     Like the modelled gaps, it loses what one step (`dt`) closes of it at the most the vehicle's
     speed bounds allow: highway-env declares a crash when the boxes, moved on by one step, would
-    intersect.
+    intersect. Like them, it counts only while the boxes can be within `lateral_margin` in y (the
+    certificate's margin is over such pairs): no vehicle moves further sideways than it drives, nor
+    reaches further than half its diagonal (a car stopped in a queue two lanes away does not).
     """
     k, m = ego_traj.shape[0], ego_traj.shape[2] - 1
     if envelope is None:
         return np.full((k, m), np.inf)
-    lo, hi, half, v_lo, v_hi = envelope
+    lo, hi, half, v_lo, v_hi = envelope.lo, envelope.hi, envelope.half, envelope.v_lo, envelope.v_hi
     # (K, 1, M) against the vehicles' (n_u, M): every roll-out in one pass.
     x_e, psi, v_e = ego_traj[:, None, 0, 1:], ego_traj[:, None, 2, 1:], ego_traj[:, None, 3, 1:]
     cos_psi = np.cos(psi)
@@ -202,7 +217,12 @@ def unmodelled_gaps(ego_traj: np.ndarray, envelope, dt: float) -> np.ndarray:
     reach = np.maximum(np.maximum(ahead, behind), 0.0)
     vx_e = v_e * cos_psi
     closing = np.where(ahead >= behind, vx_e - v_lo, v_hi - vx_e)
-    return (reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt).min(axis=1)
+    gaps = reach - half[:, None] - half_e - np.maximum(closing, 0.0) * dt
+    # The lateral clearance it can reach, one step's sideways travel early, as the gaps above.
+    half_e_y = VEHICLE_LENGTH / 2 * np.abs(np.sin(psi)) + VEHICLE_WIDTH / 2 * np.abs(cos_psi)
+    y_e = ego_traj[:, None, 1, 1:]
+    clear_y = np.abs(y_e - envelope.y[:, None]) - envelope.drift - v_hi * dt - half[:, None] - half_e_y
+    return np.where(clear_y < lateral_margin, gaps, np.inf).min(axis=1)
 
 
 class Predictor:
@@ -370,8 +390,9 @@ class Predictor:
         x0, v0, a_up, a_down = x0[:, None], v0[:, None], a_up[:, None], a_down[:, None]
         vt, t2 = v0 * t, t ** 2
         lo = x0 + np.where(t < v0 / a_down, vt - 0.5 * a_down * t2, v0 ** 2 / (2 * a_down))
-        hi = x0 + vt + 0.5 * a_up * t2
-        return lo, hi, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t
+        drift = vt + 0.5 * a_up * t2  # its path is no longer than its fastest drive
+        y0 = np.array([float(v.position[1]) for v in others])
+        return UnmodelledEnvelope(lo, x0 + drift, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t, y0, drift)
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None,
                         fresh: bool = False) -> None:
@@ -499,7 +520,8 @@ class Predictor:
             preds[c].branches.append(branch)
         if jacobians:
             self.attach_jacobians(preds[:k], snap.z0[:4, None], p[:len(EGO_PARAMS), :k], u[:, :k])
-        gaps = unmodelled_gaps(np.stack([pred.traj[0] for pred in preds[:k]]), snap.unmodelled, self.spec.dt)
+        gaps = unmodelled_gaps(np.stack([pred.traj[0] for pred in preds[:k]]), snap.unmodelled, self.spec.dt,
+                               self.spec.lateral_margin)
         for pred, gap in zip(preds[:k], gaps):
             pred.unmodelled_gap = gap
         return preds[:k]

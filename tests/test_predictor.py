@@ -396,7 +396,7 @@ def test_the_unmodelled_bound_counts_the_step_highway_env_looks_ahead(empty_env)
     predictor = Predictor(7, n_neighbours=0)
     snap = predictor.snapshot(env)
     (pred,) = predictor.predict(snap, [1])
-    lo, _, half, v_lo, _ = snap.unmodelled
+    lo, half, v_lo = snap.unmodelled.lo, snap.unmodelled.half, snap.unmodelled.v_lo
     x_e, v_e = pred.traj[0, 0, 1], pred.traj[0, 3, 1]
     assert v_lo[0, 0] == 0.0
     expected = lo[0, 0] - x_e - half[0] - VEHICLE_LENGTH / 2 - v_e * predictor.spec.dt
@@ -699,3 +699,19 @@ def test_the_keeps_clear_rule_is_the_same_in_the_model_and_in_traffic():
     for d in np.linspace(-8.0, 8.0, 321):
         assert bool(float(symbolic(d))) == physics.refuses_change(NUMERIC, d, 5.0, 5.0, 0.25)
         assert physics.refuses_change(NUMERIC, d, 5.0, 5.0) == (abs(d) <= 5.0 + KEEP_CLEAR_GAP)
+
+
+@pytest.mark.parametrize("lane, bounds", [(("b", "c", 0), True), (scenario.MERGE_LANE, False)])
+def test_the_unmodelled_bound_counts_only_where_the_vehicle_can_reach_the_egos_side(empty_env, lane, bounds):
+    # A stopped car 30 m ahead, unmodelled: on the ego's lane it bounds the gap; in the merge lane's
+    # queue two lanes over (beside the lane the ego may change to) it cannot drive 4 m sideways
+    # within the horizon, and does not.
+    env = empty_env
+    move_ego(env, ("b", "c", 0), 100.0, 20.0)
+    place(env, lane, 130.0, 0.0, target_speed=0.0)
+    predictor = Predictor(7, n_neighbours=0)
+    snap = predictor.snapshot(env)
+    assert snap.unmodelled is not None and snap.unmodelled.drift[0, -1] < 4.0
+    (pred,) = predictor.predict(snap, [1])
+    assert np.isfinite(pred.unmodelled_gap).all() == bounds
+    assert np.isinf(pred.unmodelled_gap).all() == (not bounds)
