@@ -829,6 +829,7 @@ class Prediction:
     jac_v_ego: np.ndarray | None = None  # (T_n,) d final ego speed / d u
     branches: list = field(default_factory=list)  # the same candidate with possible cut-ins made (Snapshot.branches)
     unmodelled_gap: np.ndarray | None = None  # (M,) lower bound on the gap to any unmodelled vehicle [m]
+    unmodelled_end: object = None  # predictor.UnmodelledEnd: those the terminal condition applies to
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:

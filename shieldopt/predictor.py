@@ -191,6 +191,8 @@ class UnmodelledEnvelope(NamedTuple):
     v_hi: np.ndarray  # (n_u, M) its highest speed [m/s]
     y: np.ndarray  # (n_u,) its y at the start [m]
     drift: np.ndarray  # (n_u, M) the farthest it can have moved in y: the farthest it can have driven [m]
+    lane_y: np.ndarray  # (n_u, 2) the centre y of its lane and of its target lane, at its x [m]
+    half_y: np.ndarray  # (n_u,) half its box's extent in y at the start, as it is turned [m]
 
 
 def unmodelled_gaps(ego_traj: np.ndarray, envelope: UnmodelledEnvelope | None, dt: float,
@@ -223,6 +225,46 @@ def unmodelled_gaps(ego_traj: np.ndarray, envelope: UnmodelledEnvelope | None, d
     y_e = ego_traj[:, None, 1, 1:]
     clear_y = np.abs(y_e - envelope.y[:, None]) - envelope.drift - v_hi * dt - half[:, None] - half_e_y
     return np.where(clear_y < lateral_margin, gaps, np.inf).min(axis=1)
+
+
+class UnmodelledEnd(NamedTuple):
+    """The unmodelled vehicles at the end of a roll-out, for the terminal condition (Shield.assess).
+
+    Only those the condition applies to, as to a modelled object held on its lane (the modelled
+    ones' later lane changes are beyond the horizon too): on the ego's target lane (by its lane or
+    its target lane) or beside the ego where it ends; ahead, or behind without having been beside
+    the ego at the start (one behind on its lane is IDM's business, as on any road). Each at its
+    worst end of the envelope.
+    """
+
+    gap_ahead: np.ndarray  # bumper gap from the ego to the vehicle's lowest x (inf where it cannot be ahead) [m]
+    gap_behind: np.ndarray  # from its highest x to the ego (inf where it cannot be behind, or is IDM's business) [m]
+    v_lo: np.ndarray  # its lowest speed at the end [m/s]
+    v_hi: np.ndarray  # its highest speed at the end [m/s]
+
+
+def unmodelled_end(ego_traj: np.ndarray, ego_lane_y: float, envelope: UnmodelledEnvelope | None,
+                   lateral_margin: float = LATERAL_MARGIN) -> UnmodelledEnd | None:
+    """The unmodelled vehicles that a roll-out's terminal condition applies to (UnmodelledEnd), or None;
+    `ego_traj` (4, M+1): its ego trajectory, `ego_lane_y`: the centre y of its target lane at the end."""
+    if envelope is None:
+        return None
+    x_e, y_e, psi_e = ego_traj[0, -1], ego_traj[1, -1], ego_traj[2, -1]
+    half, y0 = envelope.half, envelope.y
+    lo, hi = envelope.lo[:, -1], envelope.hi[:, -1]
+    half_e = VEHICLE_LENGTH / 2 * abs(math.cos(psi_e)) + VEHICLE_WIDTH / 2 * abs(math.sin(psi_e))
+    half_e_y = VEHICLE_LENGTH / 2 * abs(math.sin(psi_e)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi_e))
+    psi0 = ego_traj[2, 0]
+    half_0_y = VEHICLE_LENGTH / 2 * abs(math.sin(psi0)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi0))
+    # As Shield.terminal_slack's `near`: on the ego's target lane, or its box within the margin of the ego's.
+    near = ((np.abs(envelope.lane_y - ego_lane_y) < 0.5).any(axis=1)
+            | (np.abs(y0 - y_e) - envelope.half_y - half_e_y < lateral_margin))
+    beside_at_start = np.abs(y0 - ego_traj[1, 0]) - envelope.half_y - half_0_y < lateral_margin
+    gap_ahead = np.where(near & (hi > x_e), lo - x_e - half - half_e, np.inf)
+    gap_behind = np.where(near & (lo < x_e) & ~beside_at_start, x_e - hi - half - half_e, np.inf)
+    if not (np.isfinite(gap_ahead).any() or np.isfinite(gap_behind).any()):
+        return None
+    return UnmodelledEnd(gap_ahead, gap_behind, envelope.v_lo[:, -1], envelope.v_hi[:, -1])
 
 
 class Predictor:
@@ -392,7 +434,13 @@ class Predictor:
         lo = x0 + np.where(t < v0 / a_down, vt - 0.5 * a_down * t2, v0 ** 2 / (2 * a_down))
         drift = vt + 0.5 * a_up * t2  # its path is no longer than its fastest drive
         y0 = np.array([float(v.position[1]) for v in others])
-        return UnmodelledEnvelope(lo, x0 + drift, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t, y0, drift)
+        g = self.geometry
+        lane_y = np.array([[centre_y(g, float(v.position[0]), Geometry.route_of(lane))
+                            for lane in (v.lane_index, v.target_lane_index)] for v in others])
+        half_y = np.array([v.LENGTH / 2 * abs(math.sin(v.heading)) + v.WIDTH / 2 * abs(math.cos(v.heading))
+                           for v in others])
+        return UnmodelledEnvelope(lo, x0 + drift, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t, y0, drift,
+                                  lane_y, half_y)
 
     def _fill_neighbour(self, block, v, arrays, i, ego_i, slot_of, target_lane, switch, origin_lane=None,
                         fresh: bool = False) -> None:
@@ -524,6 +572,8 @@ class Predictor:
                                self.spec.lateral_margin)
         for pred, gap in zip(preds[:k], gaps):
             pred.unmodelled_gap = gap
+            pred.unmodelled_end = unmodelled_end(pred.traj[0], pred.ego_lane_y, snap.unmodelled,
+                                                 self.spec.lateral_margin)
         return preds[:k]
 
     def _rollouts(self, z0: np.ndarray, p: np.ndarray, u: np.ndarray) -> list[Prediction]:

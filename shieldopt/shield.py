@@ -147,6 +147,7 @@ class _Assessment:
     slack: np.ndarray
     gaps: np.ndarray  # per object and step, the worst over the branches [m]
     jac_gaps: np.ndarray | None  # their Jacobians with respect to u (the same in every branch)
+    unmodelled_slack: float = math.inf  # the terminal slack of the worst unmodelled vehicle (object N + 1) [m]
 
     def collision_free(self, d_min: float) -> bool:
         """No predicted gap below d_min (the heuristic shield's test)."""
@@ -251,9 +252,26 @@ class Shield:
         if not worst >= s.d_min:  # some step has a violation (or a NaN)
             violations = np.flatnonzero((masked < s.d_min).any(axis=0))
             first = int(violations[0]) + 1 if violations.size else None
-        terminal_ok = not stops_unseen and not any(c and not x >= -1e-6 for x, c in zip(slack, constrained))  # NaN fails
+        unmodelled = self._unmodelled_slack(pred, stop_lead)
+        terminal_ok = (not stops_unseen and unmodelled >= -1e-6
+                       and not any(c and not x >= -1e-6 for x, c in zip(slack, constrained)))  # NaN fails
         slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
-        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps)
+        return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps,
+                           unmodelled)
+
+    def _unmodelled_slack(self, pred: Prediction, stop_lead: float) -> float:
+        """The terminal condition on the unmodelled vehicles (predictor.UnmodelledEnd), as on the modelled
+        ones: the worst slack over them, each at its worst end of the envelope. Not a row of the QP
+        (nor is their gap bound): a candidate that fails it is left uncertified."""
+        end = pred.unmodelled_end
+        if end is None:
+            return math.inf
+        s = self.settings
+        stop_e = float(ego_final_speed(pred.terminal)) ** 2 / (2 * -s.a_min)
+        lead = end.gap_ahead - (stop_lead - end.v_lo ** 2 / (2 * s.leader_braking))
+        follow = end.gap_behind - (end.v_hi ** 2 / (2 * s.follower_braking) - stop_e)
+        worst = float(np.min(np.minimum(lead, follow)))
+        return worst if worst == worst else -math.inf  # NaN fails
 
     def terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float | None = None):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
@@ -634,6 +652,10 @@ class Shield:
         if short.size:
             obj = int(short[np.argmin(check.slack[short])])
             return obj, f"terminal condition short by {-check.slack[obj]:.2f} m, object {obj}", in_branch
+        if not check.unmodelled_slack >= -1e-6:
+            return (self.settings.n_neighbours + 1,
+                    f"terminal condition short by {-check.unmodelled_slack:.2f} m, the bound on the unmodelled vehicles",
+                    in_branch)
         unseen = [int(j) for p in [pred, *pred.branches] for j in np.flatnonzero(self.stops_unseen(p))]
         if unseen:
             return unseen[0], f"the ego would stop unseen in the way of object {unseen[0]}", in_branch

@@ -460,11 +460,33 @@ def test_a_certificate_names_whom_it_holds_for_and_what_it_was_checked_on():
     env.reset()
     family, nominal = Shield("optimisation"), Shield("optimisation", drivers="nominal")
     cert = family.certify_action(env, 1).certificate.to_dict()
-    assert cert["drivers"] == "family" and cert["branches"]["worlds"] == ["lower", "upper"]
+    assert cert["drivers"] == "family-clear" and cert["branches"]["worlds"] == ["lower", "upper"]  # the default
     assert all(c["rule"] in BRANCH_RULES for v in cert["branches"]["cut_ins"] for c in v["changes"])
-    assert family.describe()["driver_bounds"]["time_wanted"] == [0.5, 2.0]
+    bounds = family.describe()["driver_bounds"]
+    assert bounds["time_wanted"] == [0.5, 2.0] and bounds["keeps_clear"] is True
+    assert Shield("optimisation", drivers="family").describe()["driver_bounds"]["keeps_clear"] is False
     other = nominal.certify_action(env, 1).certificate.to_dict()
     assert other["drivers"] == "nominal" and other["branches"]["worlds"] == ["nominal"]
     assert nominal.describe()["driver_bounds"] is None
     with pytest.raises(ValueError, match="drivers"):
         Shield("optimisation", drivers="aggressive")
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+def test_a_plan_ending_in_front_of_an_unmodelled_follower_needs_its_room_to_stop(empty_env, terminal, monkeypatch):
+    # The ego at 15 m/s changes left in front of a car 35 m behind at 25 m/s on that lane, which the
+    # model leaves out (N = 0): its gap bound holds over the horizon, but the car cannot stop behind
+    # an ego braking after it (hard 8484470947389959503/21, rule policy: side-swiped at the merge
+    # lane's end). The terminal condition on unmodelled vehicles refuses the plan; staying in lane,
+    # beside the car's lane, it does not apply. Without it (the negative control) the change passes.
+    import shieldopt.predictor as predictor_module
+    if not terminal:
+        monkeypatch.setattr(predictor_module, "unmodelled_end", lambda *args, **kwargs: None)
+    move_ego(empty_env, ("b", "c", 1), 60.0, 15.0)
+    place(empty_env, ("b", "c", 0), 25.0, 25.0, enable_lane_change=False, target_speed=25.0)
+    shield = Shield("optimisation", 7, n_neighbours=0)
+    snap = shield.predictor.snapshot(empty_env)
+    left, idle = (shield.assess(p) for p in shield.predictor.predict(snap, [0, 1]))
+    assert left.collision_free(shield.settings.d_min) and idle.certifies(shield.settings.d_min)
+    assert left.terminal_ok != terminal
+    assert (left.unmodelled_slack < 0) == terminal
