@@ -7,6 +7,7 @@
 # hold for, default family-clear; also family, the whole box, and nominal, highway-env's driver), DRIVERS
 # (default nominal family-clear family), POLICIES
 # and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/, another seed's to ..._seedS/).
+# KEEP_CERTIFICATES=1 keeps each run's certificates.jsonl (git-ignored), to trace a collision or a refutation.
 # RECHECK=0 skips the re-check (the shield's own outcomes only: collisions, dead ends, speed; no refutations).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,7 +26,7 @@ for shield in ${SHIELDS:-optimisation}; do
         "${PYTHON:-.venv/bin/python}" -m shieldopt.cli verify --mode "$mode" --episodes "${EPISODES:-100}" \
           --seed "${SEED:-13}" --policy "$policy" --shield "$shield" --bounds "$bounds" --drivers "$drivers" \
           "${recheck[@]}" --out "$out" --json > /dev/null || [ $? -eq 1 ]  # 1: a certificate was refuted, still a result
-        rm -f "$out/certificates.jsonl"  # ~10 MB a run; the command remakes it
+        [ "${KEEP_CERTIFICATES:-0}" = 1 ] || rm -f "$out/certificates.jsonl"  # ~10 MB a run; the command remakes it
         echo "done ${label} ${drivers} ${policy} ${mode}"
       done
     done
