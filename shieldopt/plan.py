@@ -24,7 +24,9 @@ target lane, or changing onto it):
   if it brakes at b_f (`follower_braking`), the ego's travel taken as
   v²/(2·|a_min|), less than the continuation's;
 * a stop on a lane line: the ego does not stop turned with a corner in a lane
-  whose followers' IDM would not see it (`Shield.stops_unseen`).
+  whose followers' IDM would not see it (`Shield.stops_unseen`);
+* the unmodelled vehicles (`predictor.UnmodelledEnd`): the same two conditions, held on
+  their lanes, each at the worst end of its reachable set.
 
 So from a certified state the same plan, one step on, is again a candidate at
 the next decision: the *backup*. The argument assumes what the model does not
@@ -34,9 +36,11 @@ guarantee, and each assumption is a way for the backup to fail:
   start are left to IDM, and a crashed leader stops faster than b_j;
 * nothing changes lanes towards the ego after the horizon: a possible cut-in
   whose MOBIL firing only the one-step-longer window reaches fails the backup
-  (cause "cut_in");
+  (cause "cut_in"); with keeps-clear bounds (the default) no driver changes onto
+  a lane where it would be alongside the ego;
 * the bound on the unmodelled vehicles (any acceleration IDM can command) widens
-  with every step of the window, and has no terminal condition (cause "unmodelled");
+  with every step of the window: a follower's highest speed rises by its largest
+  acceleration each step (cause "unmodelled");
 * with d_min > 0 the stop keeps gaps at or above 0, not d_min.
 The shield therefore re-verifies the shifted plan at every use. Where it fails,
 the decision is a *dead end*, recorded with its cause (`Shield._dead_end_cause`),
