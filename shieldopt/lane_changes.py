@@ -214,8 +214,8 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
     leave, where they are no followers at a later firing.
     A follower that could itself have changed lanes by the firing (`may_leave`)
     may be gone: then the criterion is also judged on the one behind it.
-    Returns a (lane index, step) for each firing where the criterion could pass, in order
-    (a late cut-in can be the worse one: the car has come closer by then).
+    Returns (lane index, step) for the first and the last firing where the criterion could pass
+    (one if they are the same; a late cut-in can be the worse one: the car has come closer by then).
     """
     if (not is_kind(vehicle, IDMVehicle) or not vehicle.enable_lane_change or changing_lanes(vehicle)
             or predicted_lane != vehicle.lane_index):
@@ -223,18 +223,23 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
     # A decision at step 0 is taken on the very state the model starts from: no doubt about it,
     # for a known driver; with driver bounds, its outcome is as open as a later one's.
     firings = [m for m in kept_firings(arrays, vehicle, dt, n_steps) if m > 0 or arrays.bounds is not None]
-    if not firings or abs(vehicle.speed) < 1:
+    # MOBIL skips a stopped car, except one stopped on the merge lane, which retries its merge
+    # (traffic.MergeHDV; hard 5765944965020759936/29: one crept off the queue into an ego changing beside it).
+    stopped_merge = tuple(vehicle.lane_index) == scenario.MERGE_LANE and getattr(vehicle, "retry_stopped_merge", False)
+    if not firings or (abs(vehicle.speed) < 1 and not stopped_merge):
         return []
+    if arrays.bounds is not None:
+        # Every step from the box's earliest firing on is a firing of some driver in the box (its
+        # delay anywhere in the box's range): hard 5765944965020759936/29, a queue car's nominal
+        # MOBIL passed one step after a box-earliest firing at which it failed.
+        firings = list(range(firings[0], n_steps))
     # Every firing in the horizon counts: one that fails the criterion now may pass a second later.
     # The criterion is judged two ways, and either passing keeps the branch: on today's state, and
     # with everyone driven on at constant speed to the firing (a follower may have passed by then).
-    first = None  # the first firing with a side lane to decide on
-    found = []
-    for fire in firings:
-        t = fire * dt
-        lane_then, position = lane_at(vehicle, network, t)
-        if first is None and side_lanes(network, lane_then):
-            first = fire
+    first = next((fire for fire in firings if side_lanes(network, lane_at(vehicle, network, fire * dt)[0])), None)
+
+    def passing(fire):  # the side lane onto which the criterion could pass at this firing, or None
+        lane_then, position = lane_at(vehicle, network, fire * dt)
         for lane_index in side_lanes(network, lane_then):
             route = Geometry.route_of(lane_index)
             # Onto a route the ego uses, or off one: a car leaving the ego's lane turns (its box
@@ -244,8 +249,23 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
                 continue
             if _criterion_may_pass(vehicle, arrays, i, route, fire, dt, ego_i, ego_routes, ego_braking, ego_leaves,
                                    leaving, today=fire == first):
-                found.append((lane_index, fire))
-                break
+                return lane_index
+        return None
+
+    # The branches take the first and the last (branch_change): search from each end.
+    found = []
+    for fire in firings:
+        lane = passing(fire)
+        if lane is not None:
+            found.append((lane, fire))
+            break
+    for fire in reversed(firings):
+        if found and fire <= found[0][1]:
+            break
+        lane = passing(fire)
+        if lane is not None:
+            found.append((lane, fire))
+            break
     return found
 
 

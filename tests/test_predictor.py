@@ -715,3 +715,21 @@ def test_the_unmodelled_bound_counts_only_where_the_vehicle_can_reach_the_egos_s
     (pred,) = predictor.predict(snap, [1])
     assert np.isfinite(pred.unmodelled_gap).all() == bounds
     assert np.isinf(pred.unmodelled_gap).all() == (not bounds)
+
+
+@pytest.mark.parametrize("retries", [True, False])
+def test_a_car_stopped_on_the_merge_lane_may_still_cut_in(empty_env, retries):
+    # MOBIL skips a stopped car, but MergeHDV retries its merge when stopped on the merge lane: with
+    # driver bounds that retry is a possible cut-in onto the lane beside (hard 5765944965020759936/29,
+    # a queue car crept off into an ego changing beside it). A car that does not retry has none.
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 20.0, 10.0)
+    car = place(env, scenario.MERGE_LANE, 45.0, 0.0, target_speed=0.0)
+    car.retry_stopped_merge = retries
+    geometry = Geometry.from_network(env.unwrapped.road.network)
+    arrays = RoadArrays.of(env.unwrapped.road, geometry, DRIVER_BOUNDS["family-clear"])
+    dt = 1.0 / env.unwrapped.config["simulation_frequency"]
+    found = possible_cut_ins(car, arrays, arrays.index(car), env.unwrapped.road.network, dt, 21, arrays.index(ego),
+                             {LOWER}, car.lane_index)
+    assert bool(found) == retries
+    assert all(tuple(lane) == ("b", "c", 1) for lane, _ in found)
