@@ -37,8 +37,8 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import (LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan, ego_final_speed,
-                             terminal_offset, terminal_offsets, terminal_speed)
+from shieldopt.model import (KP_A, LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan,
+                             ego_final_speed, terminal_offset, terminal_offsets, terminal_speed)
 from shieldopt.physics import DriverBounds
 from shieldopt.plan import Plan, stopping_distance
 from shieldopt.predictor import IDLE, Predictor, StateError
@@ -581,6 +581,20 @@ class Shield:
         # continuation argument rests on, where a switch to another action braking at a_min (the
         # fallback without a plan) is a move that nothing predicted.
         cause = self._dead_end_cause(env, snap, plan, shift, pred, check)
+        v, target = float(snap.z0[3]), snap.ego_targets[IDLE][0]
+        if KP_A * (target - v) + u[0] > 0:
+            # An uncertified plan does not speed up: its step now holds the speed (a plan whose first
+            # steps carry no correction drove its speed controller from 2 to 9 m/s through a dead end
+            # into a car creeping off the merge-lane queue, hard 1379436248322278097, random policy).
+            u = u.copy()
+            u[0] = -KP_A * (target - v)
+            (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
+            check = self.assess(pred)
+            backup = replace(backup, margin=check.margin, terminal_ok=check.terminal_ok, binding=check.binding,
+                             first_violation_step=check.first_violation, correction=[float(x) for x in u])
+            self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours,
+                                       pred)
+            cause = {**cause, "held_speed": True}
         return self._decide(step, snap, proposed, backup, candidates, start, outcome="dead_end", plan=self._plan,
                             backup=backup, dead_end=cause,
                             reason="no candidate is certified, nor the remembered plan; the plan runs uncertified")

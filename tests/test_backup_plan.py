@@ -209,3 +209,24 @@ def test_reset_and_copies_forget_the_plan(empty_env, monkeypatch):
     assert shield.certify_action(empty_env, IDLE).certificate.outcome == "backup"
     env.reset(seed=0)
     assert shield._plan is None
+
+
+def test_a_dead_end_plan_does_not_speed_up(empty_env):
+    # The plan's first step carries no correction, so its speed controller would accelerate the ego
+    # towards a target speed above its own; in a dead end the step holds the speed instead (hard
+    # 1379436248322278097: a dead-end plan sped up from 2 to 9 m/s into a car creeping off the queue).
+    from shieldopt.model import KP_A
+    _cruising(empty_env)
+    shield = Shield("optimisation")
+    env = ShieldWrapper(empty_env, shield)
+    _, _, _, _, info = env.step(IDLE)
+    assert info["shield"]["outcome"] == "certified"
+    ego = empty_env.unwrapped.vehicle
+    ego.speed = 15.0  # below its 20 m/s target
+    place(empty_env, LOWER, float(ego.position[0]) + 12.0, 0.0, enable_lane_change=False, target_speed=0.0)
+    _, _, _, _, info = env.step(IDLE)
+    cert = info["shield"]
+    assert cert["outcome"] == "dead_end" and cert["dead_end"].get("held_speed") is True
+    target = 20.0
+    assert KP_A * (target - 15.0) + cert["correction"][0] == pytest.approx(0.0, abs=1e-9)
+    assert cert["correction"] == cert["plan"]["correction"] == cert["backup"]["correction"]
