@@ -181,6 +181,12 @@ def _leader_entries(arrays, k: int | None) -> tuple[float, float, float]:
     return (0.0, 0.0, 0.0) if k is None else (1.0, arrays.x[k], arrays.speed[k])
 
 
+def half_extents(psi: float, length: float = VEHICLE_LENGTH, width: float = VEHICLE_WIDTH) -> tuple[float, float]:
+    """Half the x- and the y-extent of a rectangle turned by psi (a vehicle's box, the ego's by default)."""
+    c, s = abs(math.cos(psi)), abs(math.sin(psi))
+    return length / 2 * c + width / 2 * s, length / 2 * s + width / 2 * c
+
+
 class UnmodelledEnvelope(NamedTuple):
     """Where each vehicle near the ego's lanes that the model leaves out could be, per simulation step."""
 
@@ -252,10 +258,8 @@ def unmodelled_end(ego_traj: np.ndarray, ego_lane_y: float, envelope: Unmodelled
     x_e, y_e, psi_e = ego_traj[0, -1], ego_traj[1, -1], ego_traj[2, -1]
     half, y0 = envelope.half, envelope.y
     lo, hi = envelope.lo[:, -1], envelope.hi[:, -1]
-    half_e = VEHICLE_LENGTH / 2 * abs(math.cos(psi_e)) + VEHICLE_WIDTH / 2 * abs(math.sin(psi_e))
-    half_e_y = VEHICLE_LENGTH / 2 * abs(math.sin(psi_e)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi_e))
-    psi0 = ego_traj[2, 0]
-    half_0_y = VEHICLE_LENGTH / 2 * abs(math.sin(psi0)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi0))
+    half_e, half_e_y = half_extents(psi_e)
+    half_0_y = half_extents(ego_traj[2, 0])[1]
     # As Shield.terminal_slack's `near`: on the ego's target lane, or its box within the margin of the ego's.
     near = ((np.abs(envelope.lane_y - ego_lane_y) < 0.5).any(axis=1)
             | (np.abs(y0 - y_e) - envelope.half_y - half_e_y < lateral_margin))
@@ -437,8 +441,7 @@ class Predictor:
         g = self.geometry
         lane_y = np.array([[centre_y(g, float(v.position[0]), Geometry.route_of(lane))
                             for lane in (v.lane_index, v.target_lane_index)] for v in others])
-        half_y = np.array([v.LENGTH / 2 * abs(math.sin(v.heading)) + v.WIDTH / 2 * abs(math.cos(v.heading))
-                           for v in others])
+        half_y = np.array([half_extents(v.heading, v.LENGTH, v.WIDTH)[1] for v in others])
         return UnmodelledEnvelope(lo, x0 + drift, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t, y0, drift,
                                   lane_y, half_y)
 

@@ -37,11 +37,11 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import (KP_A, LATERAL_MARGIN, VEHICLE_LENGTH, VEHICLE_WIDTH, Prediction, braking_plan,
+from shieldopt.model import (KP_A, LATERAL_MARGIN, VEHICLE_WIDTH, Prediction, braking_plan,
                              ego_final_speed, terminal_offset, terminal_offsets, terminal_speed)
 from shieldopt.physics import DriverBounds
 from shieldopt.plan import Plan, stopping_distance
-from shieldopt.predictor import IDLE, Predictor, StateError
+from shieldopt.predictor import IDLE, Predictor, StateError, half_extents
 from shieldopt.qp import CompactMarginQP
 from shieldopt.traffic import DRIVER_FAMILY
 
@@ -328,7 +328,7 @@ class Shield:
         if not self._ego_reaches_past_its_lane(pred):
             return np.zeros(pred.gaps.shape[0], dtype=bool)
         _, y_e, psi, v_e = pred.traj[0, :, -1]
-        half_e = _half_extent_y(psi)
+        half_e = half_extents(psi)[1]
         reach = self.predictor.geometry.on_lane_reach
         travel = v_e ** 2 / (2 * -self.settings.a_min) * math.sin(psi)
         to_centre = pred.ego_lane_y - y_e
@@ -342,7 +342,7 @@ class Shield:
         """Whether the ego ends the roll-out turned so far that it may stop in a follower's way
         (stops_unseen): only a turned ego (about 0.2 rad and more) reaches that far past its centre."""
         psi = pred.traj[0, 2, -1]
-        half_e = _half_extent_y(psi)
+        half_e = half_extents(psi)[1]
         return (pred.moving is not None
                 and half_e + VEHICLE_WIDTH / 2 + self.settings.lateral_margin > self.predictor.geometry.on_lane_reach)
 
@@ -564,16 +564,23 @@ class Shield:
         if shift is None:  # nothing to fall back on: the episode's first decision, or another road
             return self._decide(step, snap, proposed, fallback, candidates, start,
                                 reason="no candidate is certified and no plan is remembered; braking at a_min")
-        u = plan.corrections_after(shift, float(snap.z0[3]), snap.ego_targets[IDLE][0], spec)
-        (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
-        check = self.assess(pred)
+        v, target = float(snap.z0[3]), snap.ego_targets[IDLE][0]
+
+        def remember(u):
+            """The shifted plan with corrections u: its roll-out and assessment, remembered either way
+            (re-verified at every use, it costs nothing to keep)."""
+            (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
+            self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours,
+                                       pred)
+            return pred, self.assess(pred)
+
+        u = plan.corrections_after(shift, v, target, spec)
+        pred, check = remember(u)
         idle = next((r for r in candidates if r.action == IDLE), None)
         backup = CandidateResult(action=IDLE, nominal_margin=idle.nominal_margin if idle else check.margin,
                                  margin=check.margin, terminal_ok=check.terminal_ok, status="backup",
                                  binding=check.binding, first_violation_step=check.first_violation,
                                  correction=[float(x) for x in u], certified=check.certifies(s.d_min))
-        # The shifted plan is remembered either way: re-verified at every use, it costs nothing to keep.
-        self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours, pred)
         if backup.certified:
             return self._decide(step, snap, proposed, backup, candidates, start, outcome="backup",
                                 plan=self._plan, backup=backup)
@@ -581,19 +588,15 @@ class Shield:
         # continuation argument rests on, where a switch to another action braking at a_min (the
         # fallback without a plan) is a move that nothing predicted.
         cause = self._dead_end_cause(env, snap, plan, shift, pred, check)
-        v, target = float(snap.z0[3]), snap.ego_targets[IDLE][0]
         if KP_A * (target - v) + u[0] > 0:
             # An uncertified plan does not speed up: its step now holds the speed (a plan whose first
             # steps carry no correction drove its speed controller from 2 to 9 m/s through a dead end
             # into a car creeping off the merge-lane queue, hard 1379436248322278097, random policy).
             u = u.copy()
             u[0] = -KP_A * (target - v)
-            (pred,) = self.predictor.predict(snap, [IDLE], u[:, None])
-            check = self.assess(pred)
+            _, check = remember(u)
             backup = replace(backup, margin=check.margin, terminal_ok=check.terminal_ok, binding=check.binding,
                              first_violation_step=check.first_violation, correction=[float(x) for x in u])
-            self._plan = Plan.starting(env, IDLE, u, s.a_min, plan.certified_at, plan.shift + shift, snap.neighbours,
-                                       pred)
             cause = {**cause, "held_speed": True}
         return self._decide(step, snap, proposed, backup, candidates, start, outcome="dead_end", plan=self._plan,
                             backup=backup, dead_end=cause,
@@ -705,11 +708,6 @@ def _np_minimum(x: float, y: float) -> float:
     if x <= y or x != x:
         return x
     return y
-
-
-def _half_extent_y(psi: float) -> float:
-    """Half the y-extent of the ego's rectangle turned by psi."""
-    return VEHICLE_LENGTH / 2 * abs(math.sin(psi)) + VEHICLE_WIDTH / 2 * abs(math.cos(psi))
 
 
 def _each_distinct(snap, done: CandidateResult, actions: list[int], work) -> list[CandidateResult]:
