@@ -53,7 +53,7 @@ from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes, Step
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
 SHIELDS = ("none", "heuristic", "optimisation")
 METRIC_FIELDS = ("kind", "step", "episode", "episodes", "return", "length", "avg_speed", "collision_rate",
-                 "success_rate", "interventions")
+                 "success_rate", "interventions", "wall_s")
 
 
 @dataclass(frozen=True)
@@ -130,10 +130,13 @@ def _csv(rows: list[dict]) -> str:
 
 
 class EpisodeLog:
-    """Per-episode training statistics of one worker, appended to the metric rows when an episode ends."""
+    """Per-episode training statistics of one worker, appended to the metric rows when an episode ends.
 
-    def __init__(self, rows: list[dict]) -> None:
-        self.rows = rows
+    `clock()` gives the run's training time so far [s], which each row records as `wall_s`.
+    """
+
+    def __init__(self, rows: list[dict], clock) -> None:
+        self.rows, self.clock = rows, clock
         self.clear()
 
     def clear(self) -> None:
@@ -149,12 +152,12 @@ class EpisodeLog:
         self.rows.append({"kind": "train", "step": step, "episode": episode, "episodes": 1, "return": self.ret,
                           "length": self.length, "avg_speed": float(np.mean(self.speeds)),
                           "collision_rate": float(info["crashed"]), "success_rate": float(info["success"]),
-                          "interventions": self.interventions})
+                          "interventions": self.interventions, "wall_s": round(self.clock(), 3)})
         self.clear()
 
 
 def evaluation_row(step: int, episode: int, result: dict) -> dict:
-    return {"kind": "eval", "step": step, "episode": episode, "length": "", **result}
+    return {"kind": "eval", "step": step, "episode": episode, "length": "", "wall_s": "", **result}
 
 
 class Run:
@@ -170,8 +173,14 @@ class Run:
         self.episode = self.state["episode"] if self.state else 0
         self.rows: list[dict] = self.state["rows"] if self.state else []
         self.evaluator = Evaluator(cfg.spec, cfg.eval_seeds(), background=cfg.eval_in_worker)
-        self.logs = [EpisodeLog(self.rows) for _ in range(cfg.workers)]
+        # Training time is counted across resumes: the checkpoint keeps what was spent before.
+        self.started = time.perf_counter() - (self.state.get("wall_s", 0.0) if self.state else 0.0)
+        self.logs = [EpisodeLog(self.rows, self.elapsed) for _ in range(cfg.workers)]
         self.eval_wait_s = 0.0  # time training waited for periodic evaluations: what they stall it by
+
+    def elapsed(self) -> float:
+        """Seconds of training so far, earlier sittings of a resumed run included."""
+        return time.perf_counter() - self.started
 
     def initial_weights(self) -> dict | None:
         """The saved model of a resumed run, or the curriculum's starting weights, or None."""
@@ -217,7 +226,7 @@ class Run:
     def save(self, extra: dict) -> None:
         self.collect_evaluations()
         checkpoint.save(self.ckpt_path, {**extra, "step": self.step, "episode": self.episode, "rows": self.rows,
-                                         "pending_evals": self.evaluator.pending()})
+                                         "pending_evals": self.evaluator.pending(), "wall_s": self.elapsed()})
         atomic_write_text(self.out / "metrics.csv", _csv(self.rows))
 
     def finish(self, payload: dict, extra: dict) -> dict:

@@ -5,9 +5,12 @@
 Every configuration trains on hard mode under the optimisation shield at
 T_n = 7 (the headline Safe SACD setting) for N env steps, each in a fresh
 process, in rotating order over R repeats, so that all see the same machine
-load. The rate is N over the wall time of `train()`, worker start-up included; the
-CPU time per step (learner and workers together) is reported beside it, since
-on a shared machine it is the steadier of the two.
+load. The rate is N over the wall time of `train()`, worker start-up and the final
+evaluation included; the steady rate leaves them out (from metrics.csv's `wall_s`:
+the training episodes that end after the first fifth of the run; a long run's rate,
+and null for code that does not log `wall_s`). The CPU time per step (learner and
+workers together) is reported beside them, since on a shared machine it is the
+steadier measure.
 
   sacd_baseline, ppo_baseline   agents/ as committed at REF (default: the commit
                                 before env workers), on today's env: one env in
@@ -66,7 +69,7 @@ CONFIGS = {
 
 # Run in a fresh process by `--one`: builds the TrainConfig of whichever agents/ is on the path.
 DRIVER = """
-import json, os, sys, time
+import csv, json, os, sys, time
 from dataclasses import replace
 from agents import sacd as sacd_module
 from agents.train import TrainConfig, train
@@ -79,8 +82,15 @@ if __name__ == "__main__":  # not in the spawned env workers, which import this 
     seconds, c1 = time.perf_counter() - t0, os.times()
     # CPU time of the learner and of every worker it started and joined: the cost on any machine.
     cpu = sum(getattr(c1, f) - getattr(c0, f) for f in ("user", "system", "children_user", "children_system"))
-    evals = sum(1 for _ in open(cfg.out + "/metrics.csv") if _.startswith("eval,"))
+    rows = list(csv.DictReader(open(cfg.out + "/metrics.csv")))
+    evals = sum(r["kind"] == "eval" for r in rows)
+    # The steady rate: env steps per second between the first training episode to end after a fifth of
+    # the run and the last one, so start-up and the final evaluation are left out.
+    ends = [(int(r["step"]), float(r["wall_s"])) for r in rows if r["kind"] == "train" and r.get("wall_s")]
+    ends = [e for e in ends if e[0] >= result["step"] // 5]
+    steady = (ends[-1][0] - ends[0][0]) / (ends[-1][1] - ends[0][1]) if len(ends) > 2 else None
     print(json.dumps({"steps": result["step"], "seconds": seconds, "cpu_seconds": cpu, "evaluations": evals,
+                      "steady_steps_per_s": steady,
                       "eval_wait_s": result.get("eval_wait_s"), "eval_drain_s": result.get("eval_drain_s"),
                       "periodic_evaluations": result.get("periodic_evaluations"),
                       "episodes": result["episode"]}))
@@ -152,15 +162,19 @@ def main(argv=None) -> int:
             for name in names[r % len(names):] + names[:r % len(names)]:
                 t0 = time.perf_counter()
                 runs[name].append(run_one(name, args.steps, baseline_dir, args.reference))
-                print(f"{name}: {runs[name][-1]['steps_per_s']:.1f} steps/s ({time.perf_counter() - t0:.0f} s)",
+                print(f"{name}: {runs[name][-1]['steps_per_s']:.1f} steps/s, steady "
+                      f"{runs[name][-1].get('steady_steps_per_s') or float('nan'):.1f} ({time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr, flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     rate = {n: float(np.median([x["steps_per_s"] for x in v])) for n, v in runs.items()}
     cpu = {n: float(np.median([x["cpu_ms_per_step"] for x in v])) for n, v in runs.items()}
+    steady = {n: float(np.median(found)) for n, v in runs.items()
+              if (found := [x["steady_steps_per_s"] for x in v if x.get("steady_steps_per_s")])}
     result = {"steps": args.steps, "repeats": args.repeats, "baseline_ref": args.baseline,
               "setting": "hard mode, optimisation shield, T_n = 7", "cpus": os.cpu_count(),
-              "load_average_at_end": os.getloadavg()[0], "steps_per_s": rate, "cpu_ms_per_step": cpu,
+              "load_average_at_end": os.getloadavg()[0], "steps_per_s": rate, "steady_steps_per_s": steady,
+              "cpu_ms_per_step": cpu,
               "runs": runs}
     for algo in ("sacd", "ppo"):
         if algo in rate and f"{algo}_baseline" in rate:
@@ -188,7 +202,8 @@ def main(argv=None) -> int:
         print(json.dumps(result, indent=2))
     else:
         for n, v in rate.items():
-            print(f"{n:>27}: {v:.1f} steps/s, {cpu[n]:.1f} CPU ms per step")
+            print(f"{n:>27}: {v:.1f} steps/s ({steady[n]:.1f} steady), {cpu[n]:.1f} CPU ms per step" if n in steady
+                  else f"{n:>27}: {v:.1f} steps/s, {cpu[n]:.1f} CPU ms per step")
         for n in rate:
             if f"{n}_vs_reference" in result:
                 r = result[f"{n}_vs_reference"]

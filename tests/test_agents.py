@@ -1,5 +1,6 @@
 """SAC-Discrete: the losses against the paper's equations, tiny training runs, checkpoints and resume."""
 
+import csv
 import json
 import math
 import os
@@ -139,6 +140,10 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     assert final["episode"] >= state["episode"]
     steps = [int(l.split(",")[1]) for l in (tmp_path / "metrics.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps)
+    # Training time counts on across the kill: the first sitting's time is kept, none counted twice.
+    with open(tmp_path / "metrics.csv") as f:
+        walls = [float(r["wall_s"]) for r in csv.DictReader(f) if r["kind"] == "train"]
+    assert walls == sorted(walls) and walls[-1] >= state["wall_s"] > 0
     # The evaluations asked for before the kill are all recorded (a pending one is re-run on resume).
     evals = {int(l.split(",")[2]) for l in (tmp_path / "metrics.csv").read_text().splitlines() if l.startswith("eval,")}
     assert {e for e in range(3, final["episode"] + 1, 3)} <= evals
