@@ -80,7 +80,7 @@ UPPER, LOWER, RAMP = 0, 1, 2
 # (DriverBounds.keeps_clear), which waits while the ego is alongside (build_step). Unused otherwise.
 NEIGHBOUR_PARAMS = ("target_speed", "origin_route", "target_route", "switch_step", "length",
                     "present", "crashed", "origin_standstill", "first_route", "first_standstill", "upper",
-                    "keeps_clear")
+                    "keeps_clear", "crash_push")
 EGO_PARAMS = ("target_speed", "target_route")
 # Each neighbour's leader on its origin and on its target lane at the start of the horizon
 # (besides the ego, which is always a candidate): a one-hot over the N neighbours and the
@@ -555,6 +555,8 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
     row_gap, row_clear = [], []
     for i, o in enumerate(new_states[1:]):
         ex, ey = _extents(nb[i]["length"], VEHICLE_WIDTH, o[2])
+        # A crashed car may still be pushed by another (snapshot.crash_push): its box grows by that reach.
+        ex, ey = ex + nb[i]["crash_push"], ey + nb[i]["crash_push"]
         row_gap.append(_swept_gap(o[0] - ego[0], o[3] * ca.cos(o[2]) - ego_velocity[0], ex_e + ex, dt))
         row_clear.append(_swept_gap(o[1] - ego[1], o[3] * ca.sin(o[2]) - ego_velocity[1], ey_e + ey, dt))
     # The obstacle (static, a square): its gap from the ego's own rectangle, its clearance the boxes'.

@@ -24,7 +24,8 @@ from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NE
 from shieldopt.physics import OWN_STANDSTILL, DriverBounds
 from shieldopt.lane_changes import (FRESH_DECISION_RULES, branch_change, lane_change_conflict, mobil_alternatives,
                                     predicted_target_lane)
-from shieldopt.snapshot import RoadArrays, along_lane, centre_y, changing_lanes, is_kind, reachable_from
+from shieldopt.snapshot import (RoadArrays, along_lane, centre_y, changing_lanes, crash_push, is_kind,
+                                reachable_from)
 from shieldopt.traffic import MERGE_STANDSTILL_DISTANCE, MergeHDV
 
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
@@ -441,7 +442,9 @@ class Predictor:
         g = self.geometry
         lane_y = np.array([[centre_y(g, float(v.position[0]), Geometry.route_of(lane))
                             for lane in (v.lane_index, v.target_lane_index)] for v in others])
-        half_y = np.array([half_extents(v.heading, v.LENGTH, v.WIDTH)[1] for v in others])
+        push = np.array([crash_push(v, base.road) for v in others])  # a crashed car may still be pushed
+        half = half + push
+        half_y = np.array([half_extents(v.heading, v.LENGTH, v.WIDTH)[1] for v in others]) + push
         return UnmodelledEnvelope(lo, x0 + drift, half, np.maximum(v0 - a_down * t, 0.0), v0 + a_up * t, y0, drift,
                                   lane_y, half_y)
 
@@ -463,7 +466,8 @@ class Predictor:
         block[:n_nb] = (v.target_speed if self.bounds is None else 0.0, origin, target, switch, v.LENGTH, 1.0,
                         float(v.crashed), self._standstill_off(v, changing_off), first,
                         self._standstill_off(v, leaving_first), 0.0,
-                        float(fresh and self.bounds is not None and self.bounds.keeps_clear))
+                        float(fresh and self.bounds is not None and self.bounds.keeps_clear),
+                        crash_push(v, v.road))
         for r, route in enumerate((origin, target)):
             front = arrays.leader_on(i, route, exclude=(ego_i,))
             slot = block[n_nb + r * n_slot: n_nb + (r + 1) * n_slot]

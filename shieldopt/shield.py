@@ -280,10 +280,13 @@ class Shield:
         changing lanes onto it: a car that starts its change late in the horizon is not there yet):
         * a leader (ahead) must leave the ego room to stop behind it on the plan's continuation:
           gap_T − (D(v_e) − v_j²/2b_j), D the continuation's stopping distance (plan.stopping_distance);
-        * a follower that the ego has moved in front of (behind, and not overlapping at the
-          start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
-          v_e²/2b_e less than the continuation's travel.
-          A follower already behind on the ego's lane is IDM's business, as on any road.
+        * a follower must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
+          v_e²/2b_e less than the continuation's travel. That holds for one already behind on
+          the ego's lane as for one the ego moved in front of: its IDM brakes no harder than
+          b_f either, and a plan that ends braking in front of a much faster follower is rear-ended
+          on its continuation (hard 2193789665498817013, always-FASTER, nominal drivers).
+          With b_f ≤ b_e (the defaults are equal) the gap is smallest at the start or the end, so the
+          end's slack is exact.
         `stop_lead`, optional: D(v_e), if already worked out.
         """
         if stop_lead is None:
@@ -301,12 +304,12 @@ class Shield:
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
         slack, constrained = [], []
-        for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
-                                                                 overlap[:, 0].tolist(), pred.gaps[:, -1].tolist())):
+        for j, (dy_t, at_end, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
+                                                       pred.gaps[:, -1].tolist())):
             v_j, dx = terminal_speed(terminal, j), terminal_offset(terminal, j)
             near = at_end or abs(dy_t) < near_y or (heading is not None and heading[j])
             ahead = dx > 0
-            constrained.append(near and (ahead or (dx < 0 and not at_start)))  # the leaders and those followers
+            constrained.append(near and dx != 0)  # the leaders and the followers
             v_j2 = v_j * v_j
             slack.append(gap_t - (stop_lead - v_j2 / (2 * s.leader_braking)) if ahead
                          else gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))

@@ -106,6 +106,34 @@ def reachable_from(lane, x: float, y: float) -> bool:
     return bool(abs(lateral) <= 2 * lane.width and 0 <= longitudinal < lane.length + lane.VEHICLE_LENGTH)
 
 
+def crash_push(vehicle, road) -> float:
+    """How far, at most, highway-env may still push a crashed vehicle [m]: 0 for one that is not crashed.
+
+    Crashed vehicles that intersect are pushed apart each step (`Vehicle.handle_collisions`:
+    half the translation that separates their boxes after the step's motion, `impact`; all
+    of it against an obstacle), and a crashed car sliding against another can be pushed across
+    a lane line (hard 5814502206369462575, safe-sacd, nominal drivers: one slid 1.9 m sideways
+    into the ego's lane). The bound: the push pending now, plus, for each crashed vehicle or
+    obstacle it can still touch, the travel the pair has left (half of it against a vehicle).
+    A crashed vehicle brakes at its own speed per second, so it has speed × 1 s to go, and no
+    step's push exceeds the pair's relative displacement.
+    """
+    if not vehicle.crashed:
+        return 0.0
+    impact = getattr(vehicle, "impact", None)
+    push = 0.0 if impact is None else float(math.hypot(*impact))
+    speed, reach = max(float(vehicle.speed), 0.0), math.hypot(vehicle.LENGTH, vehicle.WIDTH) / 2
+    xy = vehicle.position.tolist()
+    for other in (*road.vehicles, *road.objects):
+        moving = other in road.vehicles
+        if other is vehicle or (moving and not other.crashed):
+            continue
+        travel = speed + (max(float(other.speed), 0.0) if moving else 0.0)
+        if math.dist(xy, other.position.tolist()) - reach - math.hypot(other.LENGTH, other.WIDTH) / 2 <= travel:
+            push += travel / 2 if moving else travel
+    return push
+
+
 @dataclass
 class RoadArrays:
     """State of every vehicle and object on the road, as arrays indexed like `objects`."""

@@ -18,7 +18,7 @@ from shieldopt.predictor import Predictor, StateError, speed_index
 from shieldopt.recheck import simulate_plan
 from shieldopt.lane_changes import BRANCH_RULES, mobil_firings, possible_cut_ins, predicted_target_lane
 from shieldopt.shield import DRIVER_BOUNDS
-from shieldopt.snapshot import RoadArrays, along_lane, reachable_from
+from shieldopt.snapshot import RoadArrays, along_lane, crash_push, reachable_from
 from shieldopt.traffic import MergeHDV
 
 from conftest import move_ego, place
@@ -733,3 +733,30 @@ def test_a_car_stopped_on_the_merge_lane_may_still_cut_in(empty_env, retries):
                              {LOWER}, car.lane_index)
     assert bool(found) == retries
     assert all(tuple(lane) == ("b", "c", 1) for lane, _ in found)
+
+
+def test_a_crashed_car_that_another_may_still_push_gets_that_reach(empty_env, monkeypatch):
+    # Two crashed cars sliding against each other beside the ego: highway-env pushes them apart each
+    # step (`impact`), and one slid 1.9 m sideways into the ego's lane (hard 5814502206369462575,
+    # safe-sacd, nominal drivers). Each gets half the pair's remaining travel (speed x 1 s each).
+    env = empty_env
+    road = env.unwrapped.road
+    move_ego(env, ("b", "c", 0), 100.0, 10.0)
+    sliding = place(env, ("b", "c", 1), 125.0, 6.0, enable_lane_change=False)
+    other = place(env, ("b", "c", 1), 130.0, 2.0, enable_lane_change=False)
+    assert crash_push(sliding, road) == 0.0  # nothing has crashed
+    sliding.crashed = True
+    assert crash_push(sliding, road) == 0.0  # the other is not crashed: touching it is a new crash
+    other.crashed = True
+    assert crash_push(sliding, road) == pytest.approx((6.0 + 2.0) / 2)
+    other.position = other.position + np.array([40.0, 0.0])  # out of reach of each other
+    assert crash_push(sliding, road) == 0.0
+    other.position = other.position - np.array([40.0, 0.0])
+    # The model widens the crashed car's box by that reach: the lateral clearance shrinks by it.
+    predictor = Predictor(7, 5)
+    predictor.bind(env)
+    (pred,) = predictor.predict(predictor.snapshot(env), [1])
+    j = 0 if pred.traj[1, 0, 0] == pytest.approx(sliding.position[0]) else 1
+    monkeypatch.setattr("shieldopt.predictor.crash_push", lambda v, road: 0.0)
+    (unpushed,) = predictor.predict(predictor.snapshot(env), [1])
+    assert unpushed.dy[j, 0] - pred.dy[j, 0] == pytest.approx(4.0)

@@ -10,7 +10,7 @@ import pytest
 
 import shieldopt
 from shieldopt import scenario
-from shieldopt.model import Prediction, braking_plan
+from shieldopt.model import Prediction, braking_plan, ego_final_speed, terminal_speed
 from shieldopt.qp import MarginQP
 from shieldopt.recheck import recheck
 from shieldopt.shield import Shield
@@ -359,6 +359,32 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
     j = snap.neighbours.index(follower)
     assert assessment.constrained[j] and assessment.margin > 0  # no predicted contact either way
     assert assessment.terminal_ok == terminal_ok
+
+
+@pytest.mark.parametrize("follower_behind, terminal_ok", [(25.0, False), (90.0, True)])
+def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_env, follower_behind, terminal_ok):
+    # A slow ego with a much faster car behind on its own lane (overlapping from the start): a plan
+    # that ends braking hard in front of it is rear-ended on its continuation, whatever IDM does,
+    # since IDM brakes no harder than b_f (hard 2193789665498817013, always-FASTER, nominal drivers).
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 0), 150.0, 12.0)
+    ego.target_speed = 12.0
+    follower = place(env, ("b", "c", 0), 150.0 - follower_behind, 24.0, target_speed=24.0,
+                     enable_lane_change=False)
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    (pred,) = shield.predictor.predict(snap, [IDLE])
+    assessment = shield.assess(pred)
+    j = snap.neighbours.index(follower)
+    assert assessment.overlap[j, 0] and assessment.constrained[j]
+    assert assessment.margin > 0 and assessment.terminal_ok == terminal_ok
+    # The slack is the stopping-distance comparison at the end, gap_T - (v_j²/2b_f - v_e²/2b_e), on the
+    # nominal roll-out; the assessment takes the worst over it and its branches (the box's faster world).
+    slack, constrained = shield.terminal_slack(pred, pred.dy < shield.settings.lateral_margin)
+    v_e, v_j = ego_final_speed(pred.terminal), terminal_speed(pred.terminal, j)
+    assert constrained[j] and slack[j] == pytest.approx(pred.gaps[j, -1] - (v_j ** 2 - v_e ** 2) / 12.0)
+    assert assessment.slack[j] <= slack[j]
 
 
 @pytest.mark.parametrize("heading_in", [False, True])
