@@ -231,7 +231,7 @@ class Shield:
             b_overlap = b.dy < s.lateral_margin
             use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
             gaps = np.where(use_b, b.gaps, gaps)
-            b_slack, b_constrained = self._terminal_slack(b, b_overlap, stop_lead)
+            b_slack, b_constrained = self._terminal_slack(b, b_overlap, stop_lead, behind_too=False)
             # np.where(constrained & b_constrained, np.minimum(slack, b_slack), np.where(b_constrained, b_slack, slack)):
             slack = [(_np_minimum(x, y) if c else y) if bc else x
                      for x, y, c, bc in zip(slack, b_slack, constrained, b_constrained)]
@@ -273,28 +273,33 @@ class Shield:
         worst = float(np.min(np.minimum(lead, follow)))
         return worst if worst == worst else -math.inf  # NaN fails
 
-    def terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float | None = None):
+    def terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float | None = None,
+                       behind_too: bool = True):
         """RSS-style slack per object at the end of the horizon, and which objects it constrains.
 
         Objects near the ego at the end (still overlapping it laterally, on its target lane, or
         changing lanes onto it: a car that starts its change late in the horizon is not there yet):
         * a leader (ahead) must leave the ego room to stop behind it on the plan's continuation:
           gap_T − (D(v_e) − v_j²/2b_j), D the continuation's stopping distance (plan.stopping_distance);
-        * a follower must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
-          v_e²/2b_e less than the continuation's travel. That holds for one already behind on
-          the ego's lane as for one the ego moved in front of: its IDM brakes no harder than
-          b_f either, and a plan that ends braking in front of a much faster follower is rear-ended
-          on its continuation (hard 2193789665498817013, always-FASTER, nominal drivers).
-          With b_f ≤ b_e (the defaults are equal) the gap is smallest at the start or the end, so the
-          end's slack is exact.
+        * a follower that the ego has moved in front of (behind, and not overlapping at the
+          start) must have room to stop behind the ego braking hard: gap_T − (v_j²/2b_f − v_e²/2b_e),
+          v_e²/2b_e less than the continuation's travel. With b_f ≤ b_e (the defaults are equal)
+          the gap is smallest at the start or the end, so the end's slack is exact.
+        * with `behind_too`, so must one already behind on the ego's lane: its IDM brakes no harder
+          than b_f either, and a plan that ends braking in front of a much faster follower is
+          rear-ended on its continuation (hard 2193789665498817013, always-FASTER, nominal drivers).
+          `assess` asks it of the main roll-out only, whose drivers are the box's gentlest (the
+          lower world): asked of every branch, the box's fastest followers, which IDM slows
+          in time, made the ego drive at 8 rather than 15 m/s.
         `stop_lead`, optional: D(v_e), if already worked out.
         """
         if stop_lead is None:
             stop_lead = stopping_distance(float(ego_final_speed(pred.terminal)), self.settings.a_min, self.predictor.spec)[0]
-        slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
+        slack, constrained = self._terminal_slack(pred, overlap, stop_lead, behind_too)
         return np.array(slack), np.array(constrained, dtype=bool)
 
-    def _terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float) -> tuple[list, list]:
+    def _terminal_slack(self, pred: Prediction, overlap: np.ndarray, stop_lead: float,
+                        behind_too: bool = True) -> tuple[list, list]:
         """terminal_slack's (slack, constrained), as lists of plain floats and bools."""
         s = self.settings
         terminal = pred.terminal.tolist()
@@ -304,12 +309,12 @@ class Shield:
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
         slack, constrained = [], []
-        for j, (dy_t, at_end, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
-                                                       pred.gaps[:, -1].tolist())):
+        for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
+                                                                 overlap[:, 0].tolist(), pred.gaps[:, -1].tolist())):
             v_j, dx = terminal_speed(terminal, j), terminal_offset(terminal, j)
             near = at_end or abs(dy_t) < near_y or (heading is not None and heading[j])
             ahead = dx > 0
-            constrained.append(near and dx != 0)  # the leaders and the followers
+            constrained.append(near and (ahead or (dx < 0 and (behind_too or not at_start))))
             v_j2 = v_j * v_j
             slack.append(gap_t - (stop_lead - v_j2 / (2 * s.leader_braking)) if ahead
                          else gap_t - (v_j2 / (2 * s.follower_braking) - stop_e))

@@ -361,15 +361,16 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
     assert assessment.terminal_ok == terminal_ok
 
 
-@pytest.mark.parametrize("follower_behind, terminal_ok", [(25.0, False), (90.0, True)])
-def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_env, follower_behind, terminal_ok):
+@pytest.mark.parametrize("follower_behind, speed, terminal_ok", [(30.0, 28.0, False), (90.0, 24.0, True)])
+def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_env, follower_behind, speed,
+                                                                         terminal_ok):
     # A slow ego with a much faster car behind on its own lane (overlapping from the start): a plan
     # that ends braking hard in front of it is rear-ended on its continuation, whatever IDM does,
     # since IDM brakes no harder than b_f (hard 2193789665498817013, always-FASTER, nominal drivers).
     env = empty_env
     ego = move_ego(env, ("b", "c", 0), 150.0, 12.0)
     ego.target_speed = 12.0
-    follower = place(env, ("b", "c", 0), 150.0 - follower_behind, 24.0, target_speed=24.0,
+    follower = place(env, ("b", "c", 0), 150.0 - follower_behind, speed, target_speed=speed,
                      enable_lane_change=False)
     shield = Shield("optimisation", 7)
     shield.predictor.bind(env)
@@ -380,11 +381,11 @@ def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_en
     assert assessment.overlap[j, 0] and assessment.constrained[j]
     assert assessment.margin > 0 and assessment.terminal_ok == terminal_ok
     # The slack is the stopping-distance comparison at the end, gap_T - (v_j²/2b_f - v_e²/2b_e), on the
-    # nominal roll-out; the assessment takes the worst over it and its branches (the box's faster world).
+    # main roll-out (the box's gentlest drivers), the only one that holds a follower already behind to it.
     slack, constrained = shield.terminal_slack(pred, pred.dy < shield.settings.lateral_margin)
     v_e, v_j = ego_final_speed(pred.terminal), terminal_speed(pred.terminal, j)
     assert constrained[j] and slack[j] == pytest.approx(pred.gaps[j, -1] - (v_j ** 2 - v_e ** 2) / 12.0)
-    assert assessment.slack[j] <= slack[j]
+    assert assessment.slack[j] == slack[j]
 
 
 @pytest.mark.parametrize("heading_in", [False, True])
