@@ -252,15 +252,18 @@ def possible_cut_ins(vehicle, arrays: RoadArrays, i: int, network, dt: float, n_
                 return lane_index
         return None
 
-    # The branches take the first and the last (branch_change): search from each end.
+    # The branches take the first and the last (branch_change): search from each end. Where the
+    # first search finds none, no firing passes, and the last is not looked for again.
     found = []
     for fire in firings:
         lane = passing(fire)
         if lane is not None:
             found.append((lane, fire))
             break
+    if not found:
+        return found
     for fire in reversed(firings):
-        if found and fire <= found[0][1]:
+        if fire <= found[0][1]:
             break
         lane = passing(fire)
         if lane is not None:
