@@ -288,9 +288,9 @@ class Shield:
         * with `behind_too`, so must one already behind on the ego's lane: its IDM brakes no harder
           than b_f either, and a plan that ends braking in front of a much faster follower is
           rear-ended on its continuation (hard 2193789665498817013, always-FASTER, nominal drivers).
-          `assess` asks it of the main roll-out only, whose drivers are the box's gentlest (the
-          lower world): asked of every branch, the box's fastest followers, which IDM slows
-          in time, made the ego drive at 8 rather than 15 m/s.
+          `assess` asks it of the main roll-out only (with driver bounds the lower world, each
+          IDM at its lowest acceleration over the box): asked of every branch, the box's fastest
+          followers, which IDM slows in time, made the ego drive at 8 rather than 15 m/s.
         `stop_lead`, optional: D(v_e), if already worked out.
         """
         if stop_lead is None:

@@ -124,13 +124,12 @@ def crash_push(vehicle, road) -> float:
     push = 0.0 if impact is None else float(math.hypot(*impact))
     speed, reach = max(float(vehicle.speed), 0.0), math.hypot(vehicle.LENGTH, vehicle.WIDTH) / 2
     xy = vehicle.position.tolist()
-    for other in (*road.vehicles, *road.objects):
-        moving = other in road.vehicles
-        if other is vehicle or (moving and not other.crashed):
-            continue
-        travel = speed + (max(float(other.speed), 0.0) if moving else 0.0)
+    # (other, the pair's remaining travel, the share of it that pushes this vehicle)
+    partners = [(o, speed + max(float(o.speed), 0.0), 0.5) for o in road.vehicles if o is not vehicle and o.crashed]
+    partners += [(o, speed, 1.0) for o in road.objects]
+    for other, travel, share in partners:
         if math.dist(xy, other.position.tolist()) - reach - math.hypot(other.LENGTH, other.WIDTH) / 2 <= travel:
-            push += travel / 2 if moving else travel
+            push += share * travel
     return push
 
 

@@ -381,7 +381,7 @@ def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_en
     assert assessment.overlap[j, 0] and assessment.constrained[j]
     assert assessment.margin > 0 and assessment.terminal_ok == terminal_ok
     # The slack is the stopping-distance comparison at the end, gap_T - (v_j²/2b_f - v_e²/2b_e), on the
-    # main roll-out (the box's gentlest drivers), the only one that holds a follower already behind to it.
+    # main roll-out (the box's lower world), the only one that holds a follower already behind to it.
     slack, constrained = shield.terminal_slack(pred, pred.dy < shield.settings.lateral_margin)
     v_e, v_j = ego_final_speed(pred.terminal), terminal_speed(pred.terminal, j)
     assert constrained[j] and slack[j] == pytest.approx(pred.gaps[j, -1] - (v_j ** 2 - v_e ** 2) / 12.0)
