@@ -219,25 +219,48 @@ class Shield:
         With cut-in branches, the worst of all branches counts, gap by gap.
         """
         s = self.settings
-        overlap = pred.dy < s.lateral_margin  # lateral clearance between the boxes
-        gaps = pred.gaps
         # The ego's roll-out, so its stopping distance, is the same in every branch.
         stop_lead = stopping_distance(float(ego_final_speed(pred.terminal)), s.a_min, self.predictor.spec)[0]
-        # The terminal slack in plain floats, per object, merged over the branches (as in terminal_slack).
-        slack, constrained = self._terminal_slack(pred, overlap, stop_lead)
         turned = self._ego_reaches_past_its_lane(pred)  # the ego's roll-out is the same in every branch
-        stops_unseen = turned and bool(self.stops_unseen(pred).any())
-        for b in pred.branches:
-            b_overlap = b.dy < s.lateral_margin
-            use_b = np.where(b_overlap, b.gaps, np.inf) < np.where(overlap, gaps, np.inf)
-            gaps = np.where(use_b, b.gaps, gaps)
-            b_slack, b_constrained = self._terminal_slack(b, b_overlap, stop_lead, behind_too=False)
-            # np.where(constrained & b_constrained, np.minimum(slack, b_slack), np.where(b_constrained, b_slack, slack)):
-            slack = [(_np_minimum(x, y) if c else y) if bc else x
-                     for x, y, c, bc in zip(slack, b_slack, constrained, b_constrained)]
-            constrained = [c or bc for c, bc in zip(constrained, b_constrained)]
-            overlap = overlap | b_overlap
-            stops_unseen = stops_unseen or (turned and bool(self.stops_unseen(b).any()))
+        gaps = overlap = slack = constrained = None
+        stops_unseen = False
+        main_lane_y = pred.lane_y
+        for worlds in self._versions(pred):
+            w_overlaps = [w.dy < s.lateral_margin for w in worlds]
+            v_gaps, v_overlap = worlds[0].gaps, w_overlaps[0]
+            if len(worlds) == 2:
+                (lo, up), (lo_overlap, up_overlap) = worlds, w_overlaps
+                use_up = np.where(up_overlap, up.gaps, np.inf) < np.where(lo_overlap, lo.gaps, np.inf)
+                v_gaps, v_overlap = np.where(use_up, up.gaps, lo.gaps), lo_overlap | up_overlap
+                # An object whose lane this cut-in version leaves as it is (all of them in the main
+                # version) moves sideways only as its lane change already under way paces it. For a
+                # driver between the bounds it is then between the worlds in x and in y, but not
+                # jointly: pulling out of a queue towards the ego's lane, it can be as near as the
+                # lower world has it and as far across as the upper one has it. So its gap counts
+                # where either world's boxes overlap, and is the smaller of the two. An object that
+                # the version sends to another lane stays per world: there the worlds' MOBIL gates
+                # differ, and mixing them would put a car across the ego's lane while MOBIL holds it back.
+                paced = np.abs(lo.lane_y - main_lane_y) < 1e-6
+                v_gaps = np.where(paced[:, None], np.minimum(lo.gaps, up.gaps), v_gaps)
+                w_overlaps = [np.where(paced[:, None], v_overlap, o) for o in w_overlaps]
+            if gaps is None:
+                gaps, overlap = v_gaps, v_overlap
+            else:
+                use_v = np.where(v_overlap, v_gaps, np.inf) < np.where(overlap, gaps, np.inf)
+                gaps = np.where(use_v, v_gaps, gaps)
+                overlap = overlap | v_overlap
+            for w, w_overlap in zip(worlds, w_overlaps):
+                # The terminal slack in plain floats, per object, merged over the branches (as in terminal_slack).
+                w_slack, w_constrained = self._terminal_slack(w, w_overlap, stop_lead, behind_too=w is pred)
+                if slack is None:
+                    slack, constrained = w_slack, w_constrained
+                else:
+                    # np.where(constrained & w_constrained, np.minimum(slack, w_slack),
+                    #          np.where(w_constrained, w_slack, slack)):
+                    slack = [(_np_minimum(x, y) if c else y) if wc else x
+                             for x, y, c, wc in zip(slack, w_slack, constrained, w_constrained)]
+                    constrained = [c or wc for c, wc in zip(constrained, w_constrained)]
+                stops_unseen = stops_unseen or (turned and bool(self.stops_unseen(w).any()))
         # The unmodelled vehicles' bound joins as one more object, index N + 1, always overlapping.
         masked = np.full((gaps.shape[0] + 1, gaps.shape[1]), np.inf)
         np.copyto(masked[:-1], gaps, where=overlap)
@@ -258,6 +281,18 @@ class Shield:
         slack, constrained = np.array(slack), np.array(constrained, dtype=bool)
         return _Assessment(margin, binding, first, terminal_ok, overlap, constrained, slack, gaps, pred.jac_gaps,
                            unmodelled)
+
+    def _versions(self, pred: Prediction) -> list[tuple[Prediction, ...]]:
+        """The roll-outs of a candidate grouped by cut-in version (the main one first): with driver
+        bounds each version's lower- and upper-world roll-outs (Snapshot.branches lists the lower
+        worlds, then the upper ones in the same order), else each roll-out alone."""
+        rollouts = [pred, *pred.branches]
+        if self.predictor.bounds is None or len(rollouts) == 1:
+            return [(r,) for r in rollouts]
+        half, odd = divmod(len(rollouts), 2)
+        if odd:
+            raise ValueError(f"{len(rollouts)} roll-outs with driver bounds: expected a lower and an upper world each")
+        return list(zip(rollouts[:half], rollouts[half:]))
 
     def _unmodelled_slack(self, pred: Prediction, stop_lead: float) -> float:
         """The terminal condition on the unmodelled vehicles (predictor.UnmodelledEnd), as on the modelled

@@ -517,3 +517,48 @@ def test_a_plan_ending_in_front_of_an_unmodelled_follower_needs_its_room_to_stop
     assert left.collision_free(shield.settings.d_min) and idle.certifies(shield.settings.d_min)
     assert left.terminal_ok != terminal
     assert (left.unmodelled_slack < 0) == terminal
+
+
+def _world(gap: float, dy: float, lane_y: float, m: int = 21) -> Prediction:
+    """A one-neighbour roll-out (the neighbour, then the obstacle far away) with a constant gap and clearance."""
+    return Prediction(traj=np.zeros((2, 4, m + 1)), gaps=np.array([[gap] * m, [1e9] * m]),
+                      dy=np.array([[dy] * m, [5.0] * m]), a_ego=np.zeros(m),
+                      terminal=np.array([0.0, 0.0, 0.0, gap + 5.0, 0.0, 1e9]), dy_target=np.array([0.0, 50.0]),
+                      moving=np.array([True, False]), lane_y=np.array([lane_y, 8.0]), ego_lane_y=0.0)
+
+
+@pytest.mark.parametrize("decided_by_the_version", [False, True])
+def test_a_lane_change_under_way_counts_the_nearer_world_where_either_world_overlaps(empty_env, decided_by_the_version):
+    # README verify at N = 7, hard 8891217028645005422, step 113: a car standing in a queue, turned
+    # towards the ego's lane. The lower world keeps it standing, near but laterally clear; the
+    # upper world pulls it across, overlapping but further ahead. The nominal driver pulled out
+    # between them, as near as the one and as far across as the other, and refuted a 2.6 m margin
+    # at 1.5 m. Where a cut-in version sends the car to another lane than the main roll-out has it
+    # on (a MOBIL decision, which the worlds may take differently), the worlds stay apart.
+    shield = Shield("optimisation")
+    shield.predictor.bind(empty_env)
+    assert shield.predictor.bounds is not None
+    if decided_by_the_version:  # lower worlds, then upper worlds: main version far off, cut-in version near
+        far = _world(9.0, 5.0, 0.0)
+        pred = replace(far, branches=[_world(1.0, 0.8, 4.0), _world(9.0, 5.0, 0.0), _world(2.6, 0.0, 4.0)])
+    else:
+        pred = replace(_world(1.0, 0.8, 0.0), branches=[_world(2.6, 0.0, 0.0)])
+    assert shield.assess(pred).margin == pytest.approx(2.6 if decided_by_the_version else 1.0)
+
+
+def test_the_car_pulling_out_of_the_queue_no_longer_refutes_a_certificate_at_seven_neighbours():
+    from shieldopt.verify import load_policy
+    policy = load_policy("safe-sacd")
+    shield = Shield("optimisation", 7, n_neighbours=7)
+    certificates = []
+    env = ShieldWrapper(shieldopt.make_env("hard"), shield,
+                        on_decision=lambda env, d: certificates.append((d.certificate.to_dict(),
+                                                                        recheck(env, d.certificate.to_dict(), shield.settings.lateral_margin))))
+    seed = 8891217028645005422
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    while len(certificates) < 117:
+        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
+        assert not (terminated or truncated)
+    checked = [(c, r) for c, r in certificates[113:117] if c["certified"]]
+    assert checked and not any(r.violated for _, r in checked)
