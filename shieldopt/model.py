@@ -60,6 +60,9 @@ VEHICLE_LENGTH = Vehicle.LENGTH
 VEHICLE_WIDTH = Vehicle.WIDTH
 LANE_MARGIN = 1.0  # [m] `on_lane(margin=1)` in neighbour searches
 LATERAL_MARGIN = 0.5  # [m] default of the shield's lateral_margin: gaps count while the boxes are this near in y
+# Default number of neighbours modelled with IDM/MOBIL; the rest fall to the unmodelled bound. 7, not the
+# observation's 5: at 5 that bound caused most dead ends (docs/shield.md, "how many neighbours to model").
+N_NEIGHBOURS = 7
 BIG = 1e9  # [m] a distance that stands for none
 # The keeps-clear rule in the model (DriverBounds.keeps_clear): a change the ego refuses, alongside, waits.
 # The model refuses only where it is sure highway-env's driver would: the ego's centre this far inside

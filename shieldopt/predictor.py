@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, N_NEIGHBOURS, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
                              VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
                              OBSTACLE_PARAMS, mapped, neighbour_offset, neighbour_rows, neighbour_rows_index, obstacle_index,
                              param_size, second_change_columns,
@@ -275,7 +275,7 @@ def unmodelled_end(ego_traj: np.ndarray, ego_lane_y: float, envelope: Unmodelled
 class Predictor:
     """Predicts the ego's N nearest neighbours and the ego over `horizon` policy steps."""
 
-    def __init__(self, horizon: int = 7, n_neighbours: int = 5, ego_braking: float = 6.0,
+    def __init__(self, horizon: int = 7, n_neighbours: int = N_NEIGHBOURS, ego_braking: float = 6.0,
                  bound_unmodelled: bool = True, lateral_margin: float = LATERAL_MARGIN,
                  bounds: DriverBounds | None = None) -> None:
         """`ego_braking` [m/s²]: the hardest the ego can brake, for judging possible cut-ins;

@@ -37,7 +37,7 @@ import numpy as np
 
 from shieldopt import scenario
 from shieldopt.certificate import CandidateResult, Certificate
-from shieldopt.model import (KP_A, LATERAL_MARGIN, VEHICLE_WIDTH, Prediction, braking_plan,
+from shieldopt.model import (KP_A, LATERAL_MARGIN, N_NEIGHBOURS, VEHICLE_WIDTH, Prediction, braking_plan,
                              ego_final_speed, terminal_offset, terminal_offsets, terminal_speed)
 from shieldopt.physics import DriverBounds
 from shieldopt.plan import Plan, stopping_distance
@@ -61,7 +61,7 @@ class ShieldSettings:
     """Settings of both shields. Units in brackets."""
 
     horizon: int = 7  # T_n [policy steps]
-    n_neighbours: int = 5  # N modelled neighbours, the same selection as the observation
+    n_neighbours: int = N_NEIGHBOURS  # N modelled neighbours, the nearest (Predictor.neighbours)
     d_min: float = 0.0  # a gap below this is a predicted collision [m]
     lateral_margin: float = LATERAL_MARGIN  # gaps count while the boxes' lateral clearance < this [m]
     t_cap: float = 30.0  # cap on the optimised minimum gap, keeps the QP bounded [m]
