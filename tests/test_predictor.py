@@ -53,7 +53,8 @@ def test_horizons_build_and_predict(horizon):
     out = pred.predict(snap, [0, 1, 2, 3, 4], jacobians=True)
     assert len(out) == 5
     for p in out:
-        assert p.gaps.shape == (6, 3 * horizon) and p.jac_gaps.shape == (6, 3 * horizon, horizon)
+        objects = pred.n_neighbours + 1  # and the obstacle
+        assert p.gaps.shape == (objects, 3 * horizon) and p.jac_gaps.shape == (objects, 3 * horizon, horizon)
         assert np.all(np.isfinite(p.traj)) and np.all(np.isfinite(p.jac_gaps))
 
 
@@ -67,7 +68,7 @@ def test_the_compiled_model_matches_the_virtual_machine(tmp_path, monkeypatch):
     monkeypatch.setenv("SHIELDOPT_CACHE", str(tmp_path))
     compiled_step, compiled_final, compiled_sens = compile_functions([step, final, sens])
     assert compiled_step.is_a("External") and list(tmp_path.glob("model-*.so"))
-    pred = Predictor(5)
+    pred = Predictor(5, n_neighbours=spec.n_neighbours)
     snap = pred.snapshot(env)
     rng = np.random.default_rng(0)
     z, p, u = snap.z0, snap.candidate_params(3), rng.normal(size=5)
