@@ -354,9 +354,12 @@ def branch_change(v, arrays: RoadArrays, i, ego_i, ego_routes, target_lane, swit
         ego_leaves=ego_leaves, leaving=leaving))
     cut_in = (passable[-1] if late else passable[0]) if passable else None
     rule = "criterion_may_pass" if cut_in is not None else None
-    if (cut_in is None and tuple(target_lane) != tuple(v.lane_index)
+    # The change may still be aborted as the conflict closes in. An abort takes the car back to the
+    # lane it leaves: where no plan of the ego goes, that is no threat, and the change onward, towards
+    # the ego (second_change, below), is the one to fear (hard 2255378350361712636, step 88).
+    if (cut_in is None and tuple(target_lane) != tuple(v.lane_index) and Geometry.route_of(v.lane_index) in ego_routes
             and lane_change_conflict(v, target_lane, arrays.objects, targets, within=2.0, arrays=arrays)):
-        cut_in, rule = (v.lane_index, 0), "may_abort"  # the change may still be aborted as the conflict closes in
+        cut_in, rule = (v.lane_index, 0), "may_abort"
     for other, name in ((alternatives, "speed_flips"), (aborted, "abort_undone")):
         if id(v) in other and (cut_in is None or other[id(v)][1] < cut_in[1]):
             cut_in, rule = other[id(v)], name  # the earlier change is the one to fear

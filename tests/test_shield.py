@@ -562,3 +562,25 @@ def test_the_car_pulling_out_of_the_queue_no_longer_refutes_a_certificate_at_sev
         assert not (terminated or truncated)
     checked = [(c, r) for c, r in certificates[113:117] if c["certified"]]
     assert checked and not any(r.violated for _, r in checked)
+
+
+def test_a_car_leaving_the_merge_lane_may_change_on_towards_the_ego_lane():
+    # Hard 2255378350361712636 (verify seed 26, Safe SACD, N = 7), steps 88-90: a car behind came off
+    # the merge lane at 3 m/s onto lane 1 and at once changed on towards lane 0, the ego's. Its
+    # branch alternative was an abort back to the merge lane, where no plan of the ego goes, so its
+    # second change was never made in a branch: the certificates claimed the 30 m cap and the
+    # re-check found 23.3 m.
+    from shieldopt.verify import load_policy
+    policy = load_policy("safe-sacd")
+    shield = Shield("optimisation", 7, n_neighbours=7)
+    checked = []
+    env = ShieldWrapper(shieldopt.make_env("hard"), shield,
+                        on_decision=lambda env, d: checked.append(
+                            recheck(env, d.certificate.to_dict(), shield.settings.lateral_margin)))
+    seed = 2255378350361712636
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    while len(checked) < 91:
+        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
+        assert not (terminated or truncated)
+    assert not any(r.violated for r in checked[88:91])
