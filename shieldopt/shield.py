@@ -46,6 +46,7 @@ from shieldopt.qp import CompactMarginQP
 from shieldopt.traffic import DRIVER_FAMILY
 
 KINDS = ("heuristic", "optimisation")
+HEURISTIC_NEIGHBOURS = 5  # N of the heuristic shield (the optimisation shield's: model.N_NEIGHBOURS)
 # The shield's `drivers` setting: the box of driver parameters its predictions bound (None: read each HDV's own).
 DRIVER_BOUNDS = {"family": DriverBounds.of(DRIVER_FAMILY),
                  "family-clear": replace(DriverBounds.of(DRIVER_FAMILY), keeps_clear=True), "nominal": None}
@@ -61,7 +62,7 @@ class ShieldSettings:
     """Settings of both shields. Units in brackets."""
 
     horizon: int = 7  # T_n [policy steps]
-    n_neighbours: int = N_NEIGHBOURS  # N modelled neighbours, the nearest (Predictor.neighbours)
+    n_neighbours: int = N_NEIGHBOURS  # N modelled neighbours, the nearest (Predictor.neighbours); Shield sets it per kind
     d_min: float = 0.0  # a gap below this is a predicted collision [m]
     lateral_margin: float = LATERAL_MARGIN  # gaps count while the boxes' lateral clearance < this [m]
     t_cap: float = 30.0  # cap on the optimised minimum gap, keeps the QP bounded [m]
@@ -165,6 +166,8 @@ class Shield:
         if kind not in KINDS:
             raise ValueError(f"unknown shield kind {kind!r}; expected one of {list(KINDS)}")
         self.kind = kind
+        # The heuristic shield is the paper's baseline: it models the observation's 5 vehicles (SPEC §2).
+        settings.setdefault("n_neighbours", HEURISTIC_NEIGHBOURS if kind == "heuristic" else N_NEIGHBOURS)
         self.settings = ShieldSettings.create(horizon=horizon, **settings)
         # The paper's heuristic shield looks at the modelled vehicles alone.
         self.predictor = Predictor(self.settings.horizon, self.settings.n_neighbours, -self.settings.a_min,
