@@ -16,8 +16,8 @@ from typing import NamedTuple
 import numpy as np
 
 from shieldopt import scenario
-from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, N_NEIGHBOURS, NEIGHBOUR_PARAMS, RAMP, VEHICLE_LENGTH,
-                             VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
+from shieldopt.model import (EGO_PARAMS, IDM_DISTANCE_WANTED, LATERAL_MARGIN, N_NEIGHBOURS, NEIGHBOUR_PARAMS, RAMP,
+                             VEHICLE_LENGTH, VEHICLE_WIDTH, Geometry, ModelSpec, Prediction, attach_sensitivities, functions,
                              OBSTACLE_PARAMS, mapped, neighbour_offset, neighbour_rows, neighbour_rows_index, obstacle_index,
                              param_size, second_change_columns,
                              slot_size, split_rollouts)

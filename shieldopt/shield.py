@@ -219,7 +219,8 @@ class Shield:
     def assess(self, pred: Prediction) -> _Assessment:
         """Minimum gap, its binding pair, the first violation and the terminal condition of a roll-out.
 
-        With cut-in branches, the worst of all branches counts, gap by gap.
+        With cut-in branches, the worst of all branches counts, gap by gap; with driver bounds, the
+        two worlds of each branch are taken together (`_versions`).
         """
         s = self.settings
         # The ego's roll-out, so its stopping distance, is the same in every branch.
