@@ -546,20 +546,26 @@ def test_a_lane_change_under_way_counts_the_nearer_world_where_either_world_over
     assert shield.assess(pred).margin == pytest.approx(2.6 if decided_by_the_version else 1.0)
 
 
-def test_the_car_pulling_out_of_the_queue_no_longer_refutes_a_certificate_at_seven_neighbours():
+def _rechecked_safe_sacd_decisions(mode: str, seed: int, decisions: int) -> list[tuple[dict, object]]:
+    """The shipped Safe SACD's first decisions of an episode under the optimisation shield at N = 7, as
+    `shieldopt verify` runs it: each certificate with its re-check on highway-env's own models."""
     from shieldopt.verify import load_policy
     policy = load_policy("safe-sacd")
     shield = Shield("optimisation", 7, n_neighbours=7)
-    certificates = []
-    env = ShieldWrapper(shieldopt.make_env("hard"), shield,
-                        on_decision=lambda env, d: certificates.append((d.certificate.to_dict(),
-                                                                        recheck(env, d.certificate.to_dict(), shield.settings.lateral_margin))))
-    seed = 8891217028645005422
+    margin = shield.settings.lateral_margin
+    checked = []
+    env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=lambda env, d: checked.append(
+        (d.certificate.to_dict(), recheck(env, d.certificate.to_dict(), margin))))
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
-    while len(certificates) < 117:
+    while len(checked) < decisions:
         obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
         assert not (terminated or truncated)
+    return checked
+
+
+def test_the_car_pulling_out_of_the_queue_no_longer_refutes_a_certificate_at_seven_neighbours():
+    certificates = _rechecked_safe_sacd_decisions("hard", 8891217028645005422, 117)
     checked = [(c, r) for c, r in certificates[113:117] if c["certified"]]
     assert checked and not any(r.violated for _, r in checked)
 
@@ -570,17 +576,5 @@ def test_a_car_leaving_the_merge_lane_may_change_on_towards_the_ego_lane():
     # branch alternative was an abort back to the merge lane, where no plan of the ego goes, so its
     # second change was never made in a branch: the certificates claimed the 30 m cap and the
     # re-check found 23.3 m.
-    from shieldopt.verify import load_policy
-    policy = load_policy("safe-sacd")
-    shield = Shield("optimisation", 7, n_neighbours=7)
-    checked = []
-    env = ShieldWrapper(shieldopt.make_env("hard"), shield,
-                        on_decision=lambda env, d: checked.append(
-                            recheck(env, d.certificate.to_dict(), shield.settings.lateral_margin)))
-    seed = 2255378350361712636
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    while len(checked) < 91:
-        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
-        assert not (terminated or truncated)
-    assert not any(r.violated for r in checked[88:91])
+    checked = _rechecked_safe_sacd_decisions("hard", 2255378350361712636, 91)
+    assert not any(r.violated for _, r in checked[88:91])
