@@ -222,7 +222,7 @@ class RoadArrays:
         if self.bounds is None:
             return self.idm_of(v, target_speed, d, v_front)
         return physics.idm_bounds(physics.NUMERIC, self.bounds, self.geometry.speed_limit, v, d, v_front, True,
-                                  desired=(target_speed, target_speed) if known_speed else None)[1]
+                                  desired=(target_speed, target_speed) if known_speed else None, side=1)
 
     def idm_behind(self, rear: int | None, i: int, d: float | None = None) -> float:
         """`follower_idm` of object `rear` behind object i, `d` metres behind it (default: as they are,
