@@ -42,6 +42,10 @@ class SACDConfig:
     lr: float = 3e-4  # Adam learning rate, all three losses
     hidden: int = 256  # width of the two hidden layers
     target_entropy_ratio: float = 0.5  # target entropy = ratio · ln|A|; 0.98 lets α grow without bound
+    # Where the shield replaced the proposed action, also learn from the proposal: the same transition with
+    # the proposed action and the reward less this penalty (Alshiekh et al., AAAI 2018, "Safe RL via
+    # shielding"). 0, the paper's Algorithm 1, stores the executed action alone.
+    intervention_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "buffer_size", "update_every", "gradient_steps", "target_update_every", "hidden"):
@@ -49,6 +53,8 @@ class SACDConfig:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.start_steps < 0:
             raise ValueError(f"--start-steps must be non-negative, got {self.start_steps}")
+        if not (self.intervention_penalty >= 0 and math.isfinite(self.intervention_penalty)):
+            raise ValueError(f"--intervention-penalty must be a finite number >= 0, got {self.intervention_penalty}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "SACDConfig":

@@ -340,6 +340,9 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             for w, st in enumerate(steps):
                 executed = st.info["shield"]["executed"] if "shield" in st.info else int(actions[w])  # Alg. 1, l. 19
                 buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated)
+                if s.intervention_penalty and executed != int(actions[w]):  # the proposal, penalised
+                    buffer.add(obs[w], int(actions[w]), st.reward - s.intervention_penalty, st.obs.reshape(-1),
+                               st.terminated)
                 run.step += 1
                 run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
                 obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
@@ -537,16 +540,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--update-every", type=int, help=f"env steps between updates (default {SACDConfig.update_every})")
     p.add_argument("--gradient-steps", type=int, help=f"gradient steps per update (default {SACDConfig.gradient_steps})")
     p.add_argument("--start-steps", type=int, help=f"uniform-random steps first (default {SACDConfig.start_steps})")
+    p.add_argument("--target-update-every", type=int,
+                   help=f"env steps between hard target updates (default {SACDConfig.target_update_every})")
     p.add_argument("--target-entropy-ratio", type=float, default=SACDConfig.target_entropy_ratio)
+    p.add_argument("--intervention-penalty", type=float, default=SACDConfig.intervention_penalty,
+                   help="also store each replaced proposal, its reward less this (default 0: the paper's)")
     return p
 
 
 def sacd_config(args: argparse.Namespace) -> SACDConfig:
     """The paper's preset or the default, then every knob given on the command line."""
     base = PAPER if args.paper_settings else SACDConfig()
-    knobs = {k: getattr(args, k) for k in ("batch_size", "update_every", "gradient_steps", "start_steps")
+    knobs = {k: getattr(args, k) for k in ("batch_size", "update_every", "gradient_steps", "start_steps",
+                                          "target_update_every")
              if getattr(args, k) is not None}
-    return replace(base, target_entropy_ratio=args.target_entropy_ratio, **knobs)
+    return replace(base, target_entropy_ratio=args.target_entropy_ratio,
+                   intervention_penalty=args.intervention_penalty, **knobs)
 
 
 def main(argv=None) -> int:

@@ -85,6 +85,30 @@ def test_tiny_training_saves_and_loads(tmp_path, algo, shield, workers):
     assert config["seed_streams"]["train"]["purpose"] == "train" and len(config["seed_streams"]["eval"]["seeds"]) == 1
 
 
+@pytest.mark.parametrize("penalty", [0.0, 1.5])
+def test_a_replaced_proposal_is_also_learnt_from_with_the_penalty(tmp_path, penalty):
+    """With an intervention penalty, each replaced proposal follows its executed twin in the buffer:
+    the same observations, the proposed action, the reward less the penalty; without one, nothing extra."""
+    cfg = TrainConfig(algo="sacd", shield="heuristic", mode="hard", steps=200, seed=4, out=str(tmp_path),
+                      eval_every_episodes=1000, eval_episodes=1, checkpoint_every=200, workers=1,
+                      sacd=SACDConfig(start_steps=200, batch_size=32, intervention_penalty=penalty))
+    train(cfg, progress=False)
+    saved = checkpoint.load(tmp_path / "checkpoint.pt")
+    buffer = ReplayBuffer(1000, 25)
+    buffer.load_state_dict(saved["buffer"])
+    n = buffer.size
+    extra = [k for k in range(1, n) if np.array_equal(buffer.obs[k], buffer.obs[k - 1])
+             and np.array_equal(buffer.next_obs[k], buffer.next_obs[k - 1])]
+    if penalty == 0:
+        assert n == 200 and not extra
+        return
+    assert n > 200 and len(extra) == n - 200  # every extra row is a twin
+    for k in extra:
+        assert buffer.actions[k] != buffer.actions[k - 1]
+        assert buffer.rewards[k] == pytest.approx(buffer.rewards[k - 1] - penalty)
+        assert buffer.terminated[k] == buffer.terminated[k - 1]
+
+
 def _processes_mentioning(text: str) -> list[int]:
     """Live processes whose command line contains `text` (forked workers keep their learner's)."""
     found = []
@@ -155,6 +179,9 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     (["--steps", "0", "--out", "x"], "steps"),
     (["--workers", "0", "--out", "x"], "workers"),
     (["--batch-size", "0", "--out", "x"], "batch-size"),
+    (["--target-update-every", "0", "--out", "x"], "target-update-every"),
+    (["--intervention-penalty", "-1", "--out", "x"], "intervention-penalty"),
+    (["--intervention-penalty", "nan", "--out", "x"], "intervention-penalty"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
 ])
 def test_bad_training_arguments_are_one_line_exit_2(tmp_path, argv, fragment):
