@@ -1,0 +1,79 @@
+"""Where a policy's return comes from: each reward term summed per episode, under a shield.
+
+    python scripts/reward_components.py [--mode hard] [--episodes 10] [--shield optimisation] [--horizon 7]
+                                        [--policy rule|idle|faster|CHECKPOINT ...]
+
+Plays the first --episodes episodes of the validation ("eval") stream with base seed 0, the
+episodes of the learning curves, for each policy (a built-in driver or a checkpoint's actor), and
+prints per policy the mean over episodes of every term of `info["rewards"]` and of the return,
+the mean episode length, and how often each action was proposed and executed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import shieldopt  # noqa: E402
+from shieldopt import drivers  # noqa: E402
+from shieldopt.seeds import episode_seeds  # noqa: E402
+from shieldopt.shield import Shield  # noqa: E402
+from shieldopt.wrapper import ShieldWrapper  # noqa: E402
+
+BUILT_IN = {"rule": drivers.rule_based, "idle": drivers.idle, "faster": drivers.faster}
+
+
+def components(policy, mode: str, episodes: int, shield: str, horizon: int) -> dict:
+    env = shieldopt.make_env(mode, seed=0)
+    if shield != "none":
+        env = ShieldWrapper(env, Shield(shield, horizon))
+    totals, proposed, executed, lengths = collections.Counter(), collections.Counter(), collections.Counter(), []
+    rng = np.random.default_rng(0)
+    for seed in episode_seeds("eval", mode, 0, episodes):
+        obs, _ = env.reset(seed=int(seed))
+        done, steps = False, 0
+        while not done:
+            action = int(policy(env.unwrapped, rng, obs))
+            obs, reward, terminated, truncated, info = env.step(action)
+            done, steps = terminated or truncated, steps + 1
+            totals.update(info.get("rewards", {}))
+            totals["return"] += reward
+            proposed[action] += 1
+            executed[info["shield"]["executed"] if "shield" in info else action] += 1
+        lengths.append(steps)
+    return {"terms": {k: v / episodes for k, v in totals.items()}, "length": float(np.mean(lengths)),
+            "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items()))}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mode", choices=sorted(shieldopt.MODES), default="hard")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--shield", choices=["none", "heuristic", "optimisation"], default="optimisation")
+    parser.add_argument("--horizon", type=int, default=7)
+    parser.add_argument("--policy", nargs="+", default=["rule"], help="rule, idle, faster or a checkpoint path")
+    args = parser.parse_args(argv)
+    if args.episodes <= 0:
+        parser.error("--episodes must be positive")
+    from agents import checkpoint  # torch only where a checkpoint is asked for
+    policies = {}
+    for name in args.policy:
+        try:
+            policies[name] = BUILT_IN[name] if name in BUILT_IN else checkpoint.load_policy(name)
+        except checkpoint.CheckpointError as exc:
+            parser.error(str(exc))
+    for name, policy in policies.items():
+        r = components(policy, args.mode, args.episodes, args.shield, args.horizon)
+        terms = ", ".join(f"{k} {v:.1f}" for k, v in r["terms"].items())
+        print(f"{name}: {terms}; length {r['length']:.1f}; proposed {r['proposed']}; executed {r['executed']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
