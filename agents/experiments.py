@@ -157,7 +157,8 @@ def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
         if not (out / "model.pt").exists():
             train(cfg, resume=(out / "checkpoint.pt").exists(), progress=False)
         trained_s = time.perf_counter() - t0
-        result = test_policy(out / "model.pt", lambda: make(cfg), budget.test_episodes, mode)
+        # The test episodes go to as many processes as the run trained with: the same records, sooner.
+        result = test_policy(out / "model.pt", lambda: make(cfg), budget.test_episodes, mode, workers=workers)
         atomic_write_json(out / "test.json", {"run": run.name, "mode": mode, **asdict(run), "budget": asdict(budget),
                                               "train_s": trained_s, "test_s": time.perf_counter() - t0 - trained_s,
                                               "test": result, "provenance": provenance()})

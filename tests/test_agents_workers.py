@@ -82,6 +82,16 @@ def _imports(path: Path) -> set[str]:
     return found
 
 
+def test_test_episodes_shared_out_to_processes_give_the_records_of_one():
+    from agents.evaluation import evaluate_stream
+    from shieldopt.drivers import rule_based
+
+    spec = EnvSpec("easy", "heuristic", 7)
+    one = evaluate_stream(rule_based, spec.make, "test", "easy", 3, seed=5)
+    shared = evaluate_stream(rule_based, spec.make, "test", "easy", 3, seed=5, workers=2)
+    assert shared == one and [e["seed"] for e in one["per_episode"]] == seeds.episode_seeds("test", "easy", 5, 3)
+
+
 def test_the_agents_modules_import_no_cycle():
     graph = {p.stem: _imports(p) - {p.stem} for p in AGENTS.glob("*.py")}
     done, visiting = set(), []
