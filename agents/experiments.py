@@ -1,6 +1,6 @@
 """Experiment grids: methods × shields × T_n × seeds, each run a curriculum easy → medium → hard.
 
-    python -m agents.experiments GRID [--jobs 2] [--ray] [--root ROOT] [--list]
+    python -m agents.experiments GRID [--jobs 2] [--ray] [--root ROOT] [--list] [--shields none heuristic ...]
 
 A run lives in ROOT/<run>/<mode>/: agents.train's files plus test.json, the
 SPEC §1 test metrics of that stage's final policy. A stage with test.json is
@@ -27,6 +27,7 @@ from shieldopt.io import atomic_write_json, read_json
 from shieldopt.provenance import provenance
 
 CURRICULUM = ("easy", "medium", "hard")
+SHIELDS = ("none", "heuristic", "optimisation")
 
 
 @dataclass(frozen=True)
@@ -179,14 +180,16 @@ def _worker(run: Run, budget: Budget, root: str, workers: int = 1) -> tuple[str,
         return run.name, "failed:\n" + traceback.format_exc()
 
 
-def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False) -> int:
-    runs, budget = GRIDS[name]
-    for run in runs:  # before anything starts: a stale or broken stage would otherwise fail hours in
+def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False, shields: list[str] | None = None) -> int:
+    """Run the grid's chains; with `shields`, only the runs under those shields, in that order of shields."""
+    grid, budget = GRIDS[name]
+    for run in grid:  # before anything starts: a stale or broken stage would otherwise fail hours in
         stage_status(run, budget, root)
     Path(root).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(root) / f"grid_{name}.json", {"grid": name, "budget": asdict(budget),
-                                                          "runs": [{"name": r.name, **asdict(r)} for r in runs],
+                                                          "runs": [{"name": r.name, **asdict(r)} for r in grid],
                                                           "provenance": provenance()})
+    runs = grid if shields is None else [r for shield in shields for r in grid if r.shield == shield]
     if use_ray:
         import ray
 
@@ -224,6 +227,9 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=2, help="runs in parallel on this machine")
     p.add_argument("--ray", action="store_true", help="run on the Ray cluster at $RAY_ADDRESS (or a local one)")
     p.add_argument("--list", action="store_true", help="print the grid's runs and budget, run nothing")
+    p.add_argument("--shields", nargs="+", choices=SHIELDS,
+                   help="run only the runs under these shields, in this order (for example the unshielded "
+                        "rows first, which no change to the shields or to shielded learning can alter)")
     args = p.parse_args(argv)
     if args.grid not in GRIDS:
         p.error(f"unknown grid {args.grid!r}; expected one of {list(GRIDS)}")
@@ -243,7 +249,7 @@ def main(argv=None) -> int:
                 import ray  # noqa: F401
             except ImportError:
                 p.error("--ray needs Ray: pip install 'ray[default]'")
-        return run_grid(args.grid, root, args.jobs, args.ray)
+        return run_grid(args.grid, root, args.jobs, args.ray, args.shields)
     except ValueError as exc:  # GridError, or a stage's unreadable test.json
         print(f"agents.experiments: error: {exc}", file=sys.stderr)
         return 2

@@ -75,7 +75,41 @@ def test_grids_hold_three_seeds_of_the_headline_rows():
         assert {f"{prefix}_s{s}" for s in range(3)} <= set(names)
 
 
-@pytest.mark.parametrize("args, message", [(["nogrid"], "unknown grid"), (["smoke", "--jobs", "0"], "--jobs")])
+def test_a_grid_can_run_only_the_runs_under_some_shields(tmp_path, monkeypatch):
+    from agents import experiments
+
+    ran = []
+    monkeypatch.setattr(experiments, "_worker", lambda run, *a: (ran.append(run.name), (run.name, {}))[1])
+    monkeypatch.setattr(experiments, "ProcessPoolExecutor", _InlineExecutor)
+    assert experiments.run_grid("paper", str(tmp_path), jobs=1, shields=["none", "heuristic"]) == 0
+    runs = GRIDS["paper"][0]
+    assert ran == [r.name for r in runs if r.shield == "none"] + [r.name for r in runs if r.shield == "heuristic"]
+    recorded = json.loads((tmp_path / "grid_paper.json").read_text())["runs"]
+    assert [r["name"] for r in recorded] == [r.name for r in runs]  # the grid itself, not the subset
+
+
+class _InlineExecutor:
+    """ProcessPoolExecutor's interface, running each job at once in this process."""
+
+    def __init__(self, max_workers):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+@pytest.mark.parametrize("args, message", [(["nogrid"], "unknown grid"), (["smoke", "--jobs", "0"], "--jobs"),
+                                           (["smoke", "--shields", "magic"], "--shields")])
 def test_bad_arguments_exit_2(args, message):
     proc = subprocess.run([sys.executable, "-m", "agents.experiments", *args], capture_output=True, text=True)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
