@@ -28,6 +28,10 @@ class FastKinematicObservation(KinematicObservation):
             raise ValueError(f"fast observation supports order='sorted' only, not {self.order!r}")
         if self.observe_intentions:
             raise ValueError("fast observation does not support observe_intentions")
+        # KinematicObservation.space() builds a new gymnasium Box on every call (about a fifth of an
+        # observation's cost); its shape and dtype are fixed by the features and the vehicle count.
+        space = self.space()
+        self._shape, self._dtype = space.shape, space.dtype
 
     @staticmethod
     def _state(o) -> np.ndarray:
@@ -36,7 +40,7 @@ class FastKinematicObservation(KinematicObservation):
         return np.array([1.0, o.position[0], o.position[1], vx, vy])
 
     def observe(self) -> np.ndarray:
-        shape = self.space().shape
+        shape = self._shape
         if not self.env.road:
             return np.zeros(shape)
         ego = self.observer_vehicle
@@ -63,4 +67,4 @@ class FastKinematicObservation(KinematicObservation):
                         obs[:, j] = np.clip(obs[:, j], -1, 1)
         out = np.zeros(shape)
         out[: obs.shape[0]] = obs
-        return out.astype(self.space().dtype)
+        return out.astype(self._dtype)
