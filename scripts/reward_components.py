@@ -6,7 +6,8 @@
 Plays the first --episodes episodes of the validation ("eval") stream with base seed 0, the
 episodes of the learning curves, for each policy (a built-in driver or a checkpoint's actor), and
 prints per policy the mean over episodes of every term of `info["rewards"]` and of the return,
-the mean episode length, and how often each action was proposed and executed.
+the mean episode length, the average speed over all steps, and how often each action was proposed
+and executed.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def components(policy, mode: str, episodes: int, shield: str, horizon: int) -> d
     if shield != "none":
         env = ShieldWrapper(env, Shield(shield, horizon))
     totals, proposed, executed, lengths = collections.Counter(), collections.Counter(), collections.Counter(), []
+    speed_sum = 0.0
     rng = np.random.default_rng(0)
     for seed in episode_seeds("eval", mode, 0, episodes):
         obs, _ = env.reset(seed=int(seed))
@@ -44,10 +46,12 @@ def components(policy, mode: str, episodes: int, shield: str, horizon: int) -> d
             done, steps = terminated or truncated, steps + 1
             totals.update(info.get("rewards", {}))
             totals["return"] += reward
+            speed_sum += float(info["speed"])
             proposed[action] += 1
             executed[info["shield"]["executed"] if "shield" in info else action] += 1
         lengths.append(steps)
     return {"terms": {k: v / episodes for k, v in totals.items()}, "length": float(np.mean(lengths)),
+            "avg_speed": speed_sum / sum(lengths),
             "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items()))}
 
 
@@ -71,7 +75,7 @@ def main(argv=None) -> int:
     for name, policy in policies.items():
         r = components(policy, args.mode, args.episodes, args.shield, args.horizon)
         terms = ", ".join(f"{k} {v:.1f}" for k, v in r["terms"].items())
-        print(f"{name}: {terms}; length {r['length']:.1f}; proposed {r['proposed']}; executed {r['executed']}")
+        print(f"{name}: {terms}; length {r['length']:.1f}; speed {r['avg_speed']:.2f} m/s; proposed {r['proposed']}; executed {r['executed']}")
     return 0
 
 
