@@ -1,6 +1,7 @@
 """Where a policy's return comes from: each reward term summed per episode, under a shield.
 
     python scripts/reward_components.py [--mode hard] [--episodes 10] [--shield optimisation] [--horizon 7]
+                                        [--bounds family-clear|family|nominal]
                                         [--policy rule|idle|faster|CHECKPOINT ...]
 
 Plays the first --episodes episodes of the validation ("eval") stream with base seed 0, the
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import shieldopt  # noqa: E402
 from shieldopt import drivers  # noqa: E402
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS  # noqa: E402
 from shieldopt.seeds import episode_seeds  # noqa: E402
 from shieldopt.shield import Shield  # noqa: E402
 from shieldopt.wrapper import ShieldWrapper  # noqa: E402
@@ -30,10 +32,10 @@ from shieldopt.wrapper import ShieldWrapper  # noqa: E402
 BUILT_IN = {"rule": drivers.rule_based, "idle": drivers.idle, "faster": drivers.faster}
 
 
-def components(policy, mode: str, episodes: int, shield: str, horizon: int) -> dict:
+def components(policy, mode: str, episodes: int, shield: str, horizon: int, bounds: str = DEFAULT_BOUNDS) -> dict:
     env = shieldopt.make_env(mode, seed=0)
     if shield != "none":
-        env = ShieldWrapper(env, Shield(shield, horizon))
+        env = ShieldWrapper(env, Shield(shield, horizon, drivers=bounds))
     totals, proposed, executed, lengths = collections.Counter(), collections.Counter(), collections.Counter(), []
     speed_sum = 0.0
     rng = np.random.default_rng(0)
@@ -61,6 +63,7 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--shield", choices=["none", "heuristic", "optimisation"], default="optimisation")
     parser.add_argument("--horizon", type=int, default=7)
+    parser.add_argument("--bounds", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS, help="whom the shield certifies for")
     parser.add_argument("--policy", nargs="+", default=["rule"], help="rule, idle, faster or a checkpoint path")
     args = parser.parse_args(argv)
     if args.episodes <= 0:
@@ -73,7 +76,7 @@ def main(argv=None) -> int:
         except checkpoint.CheckpointError as exc:
             parser.error(str(exc))
     for name, policy in policies.items():
-        r = components(policy, args.mode, args.episodes, args.shield, args.horizon)
+        r = components(policy, args.mode, args.episodes, args.shield, args.horizon, args.bounds)
         terms = ", ".join(f"{k} {v:.1f}" for k, v in r["terms"].items())
         print(f"{name}: {terms}; length {r['length']:.1f}; speed {r['avg_speed']:.2f} m/s; proposed {r['proposed']}; executed {r['executed']}")
     return 0
