@@ -29,7 +29,7 @@ import casadi as ca
 # -fno-semantic-interposition: CasADi's helpers (casadi_fmax, casadi_sq, casadi_fabs, ...) are
 # exported functions, and in a shared library without this flag every one of their thousands of
 # calls per step goes through the PLT, never inlined. With it they inline: the same arithmetic,
-# bit-identical results, the bounded-driver roll-out about 3x faster (benchmarks/bench_model.py).
+# bit-identical results, the bounded-driver roll-out 2-3x faster (docs/shield.md).
 CFLAGS = ("-O2", "-fPIC", "-shared", "-fno-semantic-interposition")
 
 
