@@ -46,9 +46,16 @@ class SACDConfig:
     # the proposed action and the reward less this penalty (Alshiekh et al., AAAI 2018, "Safe RL via
     # shielding"). 0, the paper's Algorithm 1, stores the executed action alone.
     intervention_penalty: float = 0.0
+    # Env steps each worker takes per round, sampling its actions from its own copy of the actor, sent at the
+    # round's start: the actions lag the learner by up to this many steps. 1 is the paper's (the latest policy
+    # at every step); longer rounds even out the workers' uneven step times over the round, while the learner's
+    # updates share the cores. On 2 cores, 4 gave 1.28x the env steps per second of 1, and 8 or 16 no more
+    # (benchmarks/bench_training.py, docs/agents.md).
+    rollout_steps: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "buffer_size", "update_every", "gradient_steps", "target_update_every", "hidden"):
+        for name in ("batch_size", "buffer_size", "update_every", "gradient_steps", "target_update_every", "hidden",
+                     "rollout_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
         if self.start_steps < 0:
@@ -66,7 +73,7 @@ class SACDConfig:
 # The paper's Table II: batch 256, memory 5e5, γ 0.99, 1000 start steps, one gradient step every 4 env
 # steps, a hard target update every 8000 steps.
 PAPER = SACDConfig(batch_size=256, buffer_size=500_000, gamma=0.99, start_steps=1000, update_every=4,
-                   gradient_steps=1, target_update_every=8000)
+                   gradient_steps=1, target_update_every=8000, rollout_steps=1)
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -185,6 +192,11 @@ class SACD(nn.Module):
         self.q1_target.load_state_dict(self.q1.state_dict())
         self.q2_target.load_state_dict(self.q2.state_dict())
 
+    def actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The actor's weights as numpy arrays, for an env worker's MLPActor."""
+        return [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
+                for m in self.actor if isinstance(m, nn.Linear)]
+
     def probabilities(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.actor(obs)
         return F.softmax(logits, -1), F.log_softmax(logits, -1)
@@ -196,12 +208,6 @@ class SACD(nn.Module):
         if deterministic:
             return int(np.argmax(probs))
         return int(rng.choice(self.n_actions, p=probs / probs.sum()))
-
-    @torch.no_grad()
-    def act_batch(self, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Sampled actions for a batch of observations (one per env worker), in one forward pass."""
-        probs, _ = self.probabilities(torch.as_tensor(obs, dtype=torch.float32).reshape(len(obs), -1))
-        return np.array([rng.choice(self.n_actions, p=p / p.sum()) for p in probs.numpy().astype(np.float64)])
 
     def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The three objectives: soft Q (with Eq. 1's V), policy (Eq. 3) and temperature (Eq. 2)."""

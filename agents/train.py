@@ -48,7 +48,7 @@ from agents.acktr import ACKTR, ACKTRConfig
 from agents.evaluation import EVAL_SEED
 from agents.policies import SB3_ALGOS, sb3_class
 from agents.sacd import PAPER, SACD, ReplayBuffer, SACDConfig
-from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes, Step
+from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes
 
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
 SHIELDS = ("none", "heuristic", "optimisation")
@@ -324,31 +324,38 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
     s = cfg.sacd
     try:
         obs = envs.reset().reshape(cfg.workers, -1)
+        version, sent = 0, [-1] * cfg.workers  # the actor's version: updates so far, and each worker's copy
         while run.step < cfg.steps:
-            k = min(cfg.workers, cfg.steps - run.step)  # the last round may step fewer workers
-            if run.step < s.start_steps:
-                actions = rng.integers(n_actions, size=k)
-            else:
-                actions = model.act_batch(obs[:k], rng)
-            envs.step_async(actions)
+            # A round: each worker takes up to rollout_steps steps, the last round fewer.
+            left = cfg.steps - run.step
+            steps = [max(0, min(s.rollout_steps, left - w * s.rollout_steps)) for w in range(cfg.workers)]
+            uniform = run.step < s.start_steps  # the uniform warm-up ends at a round's end
+            layers = [None if sent[w] == version or uniform else model.actor_layers() for w in range(cfg.workers)]
+            envs.rollout_async(steps, layers, uniform)
+            sent = [version if layers[w] is not None else sent[w] for w in range(cfg.workers)]
             # The gradient steps due in this round run while the workers simulate it.
-            before, after = run.step, run.step + k
+            before, after = run.step, run.step + sum(steps)
             if after >= s.start_steps and buffer.size >= s.batch_size:
                 for _ in range(crossed(before, after, s.update_every) * s.gradient_steps):
                     model.update(buffer.sample(s.batch_size, rng))
-            steps: list[Step] = envs.step_wait()
-            for w, st in enumerate(steps):
-                executed = st.info["shield"]["executed"] if "shield" in st.info else int(actions[w])  # Alg. 1, l. 19
-                buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated)
-                if s.intervention_penalty and executed != int(actions[w]):  # the proposal, penalised
-                    buffer.add(obs[w], int(actions[w]), st.reward - s.intervention_penalty, st.obs.reshape(-1),
-                               st.terminated)
-                run.step += 1
-                run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
-                obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
+                    version += 1
+            rollouts = envs.rollout_wait()
+            for i in range(max(steps)):  # interleaved, as the workers stepped
+                for w in range(cfg.workers):
+                    if i >= len(rollouts[w]):
+                        continue
+                    proposed, st = rollouts[w][i]
+                    executed = st.info["shield"]["executed"] if "shield" in st.info else proposed  # Alg. 1, l. 19
+                    buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated)
+                    if s.intervention_penalty and executed != proposed:  # the proposal, penalised
+                        buffer.add(obs[w], proposed, st.reward - s.intervention_penalty, st.obs.reshape(-1),
+                                   st.terminated)
+                    run.step += 1
+                    run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
+                    obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
             if crossed(before, after, s.target_update_every):
                 model.hard_update()
-            bar.update(k)
+            bar.update(after - before)
             run.collect_evaluations()
             if crossed(before, after, cfg.checkpoint_every):
                 run.save({**payload(), **_sacd_extra(model, buffer, rng, envs)})
@@ -542,6 +549,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-steps", type=int, help=f"uniform-random steps first (default {SACDConfig.start_steps})")
     p.add_argument("--target-update-every", type=int,
                    help=f"env steps between hard target updates (default {SACDConfig.target_update_every})")
+    p.add_argument("--rollout-steps", type=int,
+                   help=f"env steps per worker per round, acting with the round's actor (default {SACDConfig.rollout_steps})")
     p.add_argument("--target-entropy-ratio", type=float, default=SACDConfig.target_entropy_ratio)
     p.add_argument("--intervention-penalty", type=float, default=SACDConfig.intervention_penalty,
                    help="also store each replaced proposal, its reward less this (default 0: the paper's)")
@@ -552,7 +561,7 @@ def sacd_config(args: argparse.Namespace) -> SACDConfig:
     """The paper's preset or the default, then every knob given on the command line."""
     base = PAPER if args.paper_settings else SACDConfig()
     knobs = {k: getattr(args, k) for k in ("batch_size", "update_every", "gradient_steps", "start_steps",
-                                          "target_update_every")
+                                          "target_update_every", "rollout_steps")
              if getattr(args, k) is not None}
     return replace(base, target_entropy_ratio=args.target_entropy_ratio,
                    intervention_penalty=args.intervention_penalty, **knobs)

@@ -120,6 +120,34 @@ class Step:
     reset_obs: np.ndarray | None = None
 
 
+class MLPActor:
+    """A softmax policy's forward pass in numpy: what an env worker samples its own actions from, without torch.
+
+    `layers`: [(W, b), ...] float32 arrays of an MLP with ReLU between its layers (SACD.actor_layers).
+    """
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
+        self.layers = layers
+
+    def probabilities(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, np.float32).reshape(-1)
+        for i, (w, b) in enumerate(self.layers):
+            x = w @ x + b
+            if i < len(self.layers) - 1:
+                x = np.maximum(x, 0.0)
+        z = x.astype(np.float64)
+        p = np.exp(z - z.max())
+        return p / p.sum()
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> int:
+        p = self.probabilities(obs)
+        return int(rng.choice(len(p), p=p))
+
+
+# The stream, beside an episode's seed, of the actions a worker samples in that episode (rollout).
+ACTION_STREAM = 7
+
+
 class _Local:
     """One env in this process, behind the worker protocol."""
 
@@ -127,20 +155,42 @@ class _Local:
         self.env = SeededEpisodes(spec.make(), "train", spec.mode, seed, worker, workers, episode)
         self.actions: list[int] = []  # the episode's proposed actions: with its seed, they replay it
         self.record_crashes = spec.shield != "none"  # a shielded run's collision is one to trace
+        self.n_actions = int(self.env.action_space.n)
+        self.actor: MLPActor | None = None
+        self.obs: np.ndarray | None = None
+        self.rng: np.random.Generator | None = None
 
     def reset(self) -> np.ndarray:
         self.actions = []
-        return self.env.reset()[0]
+        self.obs = self.env.reset()[0]
+        # The actions a rollout samples come from a generator of the episode's own seed: a run is
+        # reproducible however its rounds fall, and a resumed one needs no generator state.
+        self.rng = np.random.default_rng([self.env.current_seed, ACTION_STREAM])
+        return self.obs
 
     def step(self, action: int) -> Step:
         self.actions.append(int(action))
         obs, reward, terminated, truncated, info = self.env.step(int(action))
         step = Step(obs, float(reward), bool(terminated), bool(truncated), slim_info(info))
+        self.obs = obs
         if terminated or truncated:
             if step.info["crashed"] and self.record_crashes:  # env and shield are deterministic: seed and actions replay it
                 step.info["crash_replay"] = {"seed": self.env.current_seed, "actions": self.actions}
             step.reset_obs = self.reset()
         return step
+
+    def rollout(self, n: int, layers: list | None, uniform: bool) -> list[tuple[int, Step]]:
+        """n steps with actions this worker samples: uniformly, or from the actor (`layers`, if given,
+        replace the one it holds). Returns (proposed action, transition) per step."""
+        if layers is not None:
+            self.actor = MLPActor(layers)
+        if not uniform and self.actor is None:
+            raise ValueError("a rollout from the actor before the worker was sent one")
+        out = []
+        for _ in range(n):
+            action = int(self.rng.integers(self.n_actions)) if uniform else self.actor.sample(self.obs, self.rng)
+            out.append((action, self.step(action)))
+        return out
 
     def episode(self) -> int:
         return self.env.episode
@@ -292,6 +342,8 @@ class EnvWorkers:
             spec.prepare()  # once here rather than once in every forked worker
         self.workers = [_Process(b) for b in builds] if processes else [b() for b in builds]
         self._actions: list[int] = []
+        self._rollout: list = []
+        self._uniform = False
 
     def reset(self) -> np.ndarray:
         if self.processes:
@@ -313,6 +365,23 @@ class EnvWorkers:
         if self.processes:
             return [w.result() for w in stepped]
         return [w.step(a) for w, a in zip(stepped, self._actions)]
+
+    def rollout_async(self, steps: list[int], layers: list, uniform: bool) -> None:
+        """Worker i takes steps[i] steps (none if 0), sampling its own actions: uniformly, or from its
+        copy of the actor, which layers[i] replaces where it is not None (see _Local.rollout)."""
+        self._rollout = list(zip(self.workers, steps, layers))
+        self._uniform = uniform
+        if self.processes:
+            for w, n, lay in self._rollout:
+                if n:
+                    w.call_async("rollout", n, lay, uniform)
+
+    def rollout_wait(self) -> list[list[tuple[int, Step]]]:
+        """Each worker's (proposed action, transition) pairs of the last rollout_async, in worker order
+        (an empty list for a worker that took no steps)."""
+        if self.processes:
+            return [w.result() if n else [] for w, n, _ in self._rollout]
+        return [w.rollout(n, lay, self._uniform) if n else [] for w, n, lay in self._rollout]
 
     def episodes(self) -> list[int]:
         """Each worker's next episode number: what a checkpoint stores to resume the seed streams."""

@@ -18,6 +18,8 @@ steadier measure.
                                 update cost
   sacd, ppo                     today's defaults (`python -m agents.train` without flags)
   sacd_b128                     today's defaults with half the paper's minibatch (--batch-size 128)
+  sacd_r1                       today's defaults acting with the latest actor at every step
+                                (--rollout-steps 1, the paper's); not run on a --reference
   sacd_single                   today's code on the old path: --workers 1 --eval-inline
   sacd_eval, sacd_eval_inline   today's defaults with periodic evaluation, in its
                                 worker and inline: 2 evaluation episodes every 10
@@ -59,6 +61,7 @@ CONFIGS = {
     "sacd_baseline": ("baseline", {"algo": "sacd"}, {}),
     "sacd": ("current", {"algo": "sacd"}, {}),
     "sacd_b128": ("current", {"algo": "sacd"}, {"sacd": {"batch_size": 128}}),
+    "sacd_r1": ("current", {"algo": "sacd"}, {"sacd": {"rollout_steps": 1}}),
     "sacd_single": ("current", {"algo": "sacd", "workers": 1, "eval_in_worker": False}, {}),
     "sacd_eval": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2}, {}),
     "sacd_eval_inline": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2,
@@ -66,6 +69,9 @@ CONFIGS = {
     "ppo_baseline": ("baseline", {"algo": "ppo"}, {}),
     "ppo": ("current", {"algo": "ppo"}, {}),
 }
+
+# Configurations of knobs that older checkouts lack: not run on a --reference.
+CURRENT_ONLY = {"sacd_r1"}
 
 # Run in a fresh process by `--one`: builds the TrainConfig of whichever agents/ is on the path.
 DRIVER = """
@@ -150,7 +156,8 @@ def main(argv=None) -> int:
         if not (args.reference / "shieldopt" / "__init__.py").exists():
             parser.error(f"--reference {args.reference} is not a checkout of this project")
         args.reference = args.reference.resolve()
-        names = [m for n in names for m in (n, n + REFERENCE)]  # each beside its reference run
+        # each beside its reference run
+        names = [m for n in names for m in ((n,) if n in CURRENT_ONLY else (n, n + REFERENCE))]
     runs: dict[str, list[dict]] = {n: [] for n in names}
     tmp = Path(tempfile.mkdtemp(prefix="bench_training_"))
     try:
@@ -192,9 +199,11 @@ def main(argv=None) -> int:
     if args.reference is not None:
         result["reference"] = {"path": str(args.reference), "commit": _commit(args.reference)}
         for n in rate:
-            if not n.endswith(REFERENCE):
+            if not n.endswith(REFERENCE) and n + REFERENCE in rate:
                 result[f"{n}_vs_reference"] = {"steps_per_s_ratio": rate[n] / rate[n + REFERENCE],
                                                "cpu_ms_per_step_ratio": cpu[n] / cpu[n + REFERENCE]}
+                if n in steady and n + REFERENCE in steady:
+                    result[f"{n}_vs_reference"]["steady_steps_per_s_ratio"] = steady[n] / steady[n + REFERENCE]
     result["provenance"] = provenance()
     if args.out:
         atomic_write_json(args.out, result)

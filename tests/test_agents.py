@@ -109,6 +109,41 @@ def test_a_replaced_proposal_is_also_learnt_from_with_the_penalty(tmp_path, pena
         assert buffer.terminated[k] == buffer.terminated[k - 1]
 
 
+def test_the_workers_numpy_actor_gives_the_learners_probabilities():
+    """An env worker samples from MLPActor, a numpy copy of the actor: the same distribution as torch's."""
+    import torch
+
+    from agents.workers import MLPActor
+
+    torch.manual_seed(3)
+    model = SACD(25, 5, SACDConfig())
+    obs = np.random.default_rng(0).normal(size=(20, 25)).astype(np.float32)
+    expected, _ = model.probabilities(torch.from_numpy(obs))
+    actor = MLPActor(model.actor_layers())
+    got = np.stack([actor.probabilities(o) for o in obs])
+    assert np.allclose(got, expected.detach().numpy(), atol=1e-6)
+    assert np.allclose(got.sum(axis=1), 1.0)
+
+
+@pytest.mark.parametrize("rollout_steps", [1, 5])
+def test_sacd_with_two_workers_is_reproducible_and_its_actions_are_the_round_actors(tmp_path, rollout_steps):
+    """Two runs of one config fill the same buffer, whatever the machine's timing: each worker samples its
+    actions from a stream of its episode's seed, with the actor sent at its round's start."""
+    buffers = []
+    for k in range(2):
+        cfg = TrainConfig(algo="sacd", shield="none", mode="easy", steps=240, seed=5, out=str(tmp_path / str(k)),
+                          eval_every_episodes=1000, eval_episodes=1, checkpoint_every=240, workers=2,
+                          sacd=SACDConfig(start_steps=40, batch_size=16, update_every=2, rollout_steps=rollout_steps))
+        assert train(cfg, progress=False)["step"] == 240
+        buffer = ReplayBuffer(240, 25)
+        buffer.load_state_dict(checkpoint.load(tmp_path / str(k) / "checkpoint.pt")["buffer"])
+        buffers.append(buffer)
+    assert buffers[0].size == 240
+    for name in ("obs", "next_obs", "actions", "rewards", "terminated"):
+        assert np.array_equal(getattr(buffers[0], name), getattr(buffers[1], name))
+    assert len(set(buffers[0].actions[40:].tolist())) > 1  # the learnt actor acts, not a constant
+
+
 def _processes_mentioning(text: str) -> list[int]:
     """Live processes whose command line contains `text` (forked workers keep their learner's)."""
     found = []
@@ -145,7 +180,8 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     assert not _processes_mentioning(str(tmp_path)), "orphaned worker processes"
     state = checkpoint.load(ckpt)  # never half-written
     killed_at = state["step"]
-    assert killed_at % 100 == 0 and 0 < killed_at < 600
+    # Saved at the end of the first round (each worker's rollout_steps) to reach a multiple of 100.
+    assert killed_at % 100 < 2 * SACDConfig.rollout_steps and 0 < killed_at < 600
     saved = ReplayBuffer(600, 25)
     saved.load_state_dict(state["buffer"])
     assert saved.size == killed_at
