@@ -11,8 +11,9 @@ DIR/checkpoint.pt (atomic, every --checkpoint-every steps and at the end) and
 DIR/model.pt (the final policy). Uses only the public API of shieldopt.
 
 Speed on a small machine: the envs run in `--workers` processes (2 by
-default, one per core here) while the learner acts for all of them in one
-forward pass and runs its gradient steps during their env step; the periodic
+default, one per core here). A SAC-Discrete worker takes `--rollout-steps`
+steps per round, sampling its actions from a copy of the actor sent at the
+round's start, while the learner runs the round's gradient steps; the periodic
 evaluation runs in a process of its own. `--workers 1` keeps the env in the
 learner's process and `--eval-inline` evaluates there, as earlier versions did.
 

@@ -18,6 +18,7 @@ steadier measure.
                                 update cost
   sacd, ppo                     today's defaults (`python -m agents.train` without flags)
   sacd_b128                     today's defaults with half the paper's minibatch (--batch-size 128)
+  sacd_w3                       today's defaults with a third env worker (--workers 3)
   sacd_r1                       today's defaults acting with the latest actor at every step
                                 (--rollout-steps 1, the paper's); not run on a --reference
   sacd_single                   today's code on the old path: --workers 1 --eval-inline
@@ -61,6 +62,7 @@ CONFIGS = {
     "sacd_baseline": ("baseline", {"algo": "sacd"}, {}),
     "sacd": ("current", {"algo": "sacd"}, {}),
     "sacd_b128": ("current", {"algo": "sacd"}, {"sacd": {"batch_size": 128}}),
+    "sacd_w3": ("current", {"algo": "sacd", "workers": 3}, {}),
     "sacd_r1": ("current", {"algo": "sacd"}, {"sacd": {"rollout_steps": 1}}),
     "sacd_single": ("current", {"algo": "sacd", "workers": 1, "eval_in_worker": False}, {}),
     "sacd_eval": ("current", {"algo": "sacd", "eval_every_episodes": 10, "eval_episodes": 2}, {}),
