@@ -73,10 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the HDVs' parameters: highway-env's (nominal) or drawn per vehicle from the "
                              "family of SPEC §6.3 (default: nominal)")
     verify.add_argument("--bounds", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS,
-                        help="whom the shield's certificates hold for: every driver in the family's box, "
-                             "or highway-env's nominal driver (default: family)")
-    verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|idle|random|faster|PATH",
-                        help="the shipped trained Safe SACD agent, a scripted policy, a weights file (.npz) "
+                        help="whom the shield's certificates hold for: family-clear (every driver in the family's "
+                             "box whose MOBIL keeps clear of the ego), family (the whole box) or nominal "
+                             f"(highway-env's driver) (default: {DEFAULT_BOUNDS})")
+    verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|rule|idle|random|faster|PATH",
+                        help="the shipped trained Safe SACD agent, the rule-based driver, a scripted policy, a weights file (.npz) "
                              "or a training checkpoint (model.pt, needs the agents extra) (default: safe-sacd)")
     verify.add_argument("--out", type=Path, default=None,
                         help="folder for certificates.jsonl and summary.json (default: runs/verify, git-ignored)")

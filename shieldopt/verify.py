@@ -29,7 +29,6 @@ from shieldopt.stats import wilson_interval
 from shieldopt.wrapper import ShieldWrapper
 
 SHIELDS = ("heuristic", "optimisation", "none")
-BUILTIN_POLICIES = ("idle", "random", "faster")
 # The trained Safe SACD agent shipped with the package, as plain weights (scripts/export_policy.py),
 # so that the default run needs neither torch nor the agents package.
 DEFAULT_POLICY = "safe-sacd"
@@ -82,7 +81,7 @@ def load_policy(spec: str) -> Policy:
     if spec in SHIPPED_POLICIES and not path.exists():
         raise ValueError(f"the shipped {spec} policy is missing from the installation: {path}")
     if not path.exists():
-        names = [DEFAULT_POLICY, *BUILTIN_POLICIES]
+        names = [DEFAULT_POLICY, *POLICIES]
         raise ValueError(f"unknown policy {spec!r}: not one of {names} and no such file")
     if path.suffix == ".npz":
         return MLPPolicy.load(path)  # raises PolicyError (a ValueError) on a bad file
