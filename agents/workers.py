@@ -408,14 +408,19 @@ class _Builder:
         return _Local(self.spec, self.seed, self.worker, self.workers, self.episode)
 
 
-def run_episodes(act: Callable[[np.ndarray], int], env: gymnasium.Env, seeds) -> list[dict]:
-    """One record per episode of `act(obs) -> action` on `env`, reset with each of `seeds`."""
+def run_episodes(act: Callable[[np.ndarray], int], env: gymnasium.Env, seeds,
+                 on_step: Callable[[int, dict], None] | None = None) -> list[dict]:
+    """One record per episode of `act(obs) -> action` on `env`, reset with each of `seeds`;
+    `on_step(action, info)`, if given, sees every step."""
     per_episode = []
     for seed in seeds:
         obs, _ = env.reset(seed=int(seed))
         done, ret, speeds, interventions = False, 0.0, [], 0
         while not done:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
+            action = act(obs)
+            obs, reward, terminated, truncated, info = env.step(action)
+            if on_step is not None:
+                on_step(action, info)
             ret += float(reward)
             speeds.append(float(info["speed"]))
             interventions += int(info.get("shield", {}).get("intervened", False))

@@ -23,37 +23,30 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import shieldopt  # noqa: E402
+from agents.workers import EnvSpec, run_episodes  # noqa: E402
 from shieldopt import drivers  # noqa: E402
 from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS  # noqa: E402
 from shieldopt.seeds import episode_seeds  # noqa: E402
-from shieldopt.shield import Shield  # noqa: E402
-from shieldopt.wrapper import ShieldWrapper  # noqa: E402
 
 BUILT_IN = {"rule": drivers.rule_based, "idle": drivers.idle, "faster": drivers.faster}
 
 
 def components(policy, mode: str, episodes: int, shield: str, horizon: int, bounds: str = DEFAULT_BOUNDS) -> dict:
-    env = shieldopt.make_env(mode, seed=0)
-    if shield != "none":
-        env = ShieldWrapper(env, Shield(shield, horizon, drivers=bounds))
-    totals, proposed, executed, lengths = collections.Counter(), collections.Counter(), collections.Counter(), []
-    speed_sum = 0.0
+    env = EnvSpec(mode, shield, horizon, bounds).make()
+    totals, proposed, executed = collections.Counter(), collections.Counter(), collections.Counter()
     rng = np.random.default_rng(0)
-    for seed in episode_seeds("eval", mode, 0, episodes):
-        obs, _ = env.reset(seed=int(seed))
-        done, steps = False, 0
-        while not done:
-            action = int(policy(env.unwrapped, rng, obs))
-            obs, reward, terminated, truncated, info = env.step(action)
-            done, steps = terminated or truncated, steps + 1
-            totals.update(info.get("rewards", {}))
-            totals["return"] += reward
-            speed_sum += float(info["speed"])
-            proposed[action] += 1
-            executed[info["shield"]["executed"] if "shield" in info else action] += 1
-        lengths.append(steps)
-    return {"terms": {k: v / episodes for k, v in totals.items()}, "length": float(np.mean(lengths)),
-            "avg_speed": speed_sum / sum(lengths),
+
+    def tally(action: int, info: dict) -> None:
+        totals.update(info.get("rewards", {}))
+        proposed[action] += 1
+        executed[info["shield"]["executed"] if "shield" in info else action] += 1
+
+    records = run_episodes(lambda obs: int(policy(env.unwrapped, rng, obs)), env,
+                           episode_seeds("eval", mode, 0, episodes), on_step=tally)
+    totals["return"] = sum(r["return"] for r in records)
+    steps = sum(r["length"] for r in records)
+    return {"terms": {k: v / episodes for k, v in totals.items()}, "length": steps / episodes,
+            "avg_speed": sum(r["speed_sum"] for r in records) / steps,
             "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items()))}
 
 
