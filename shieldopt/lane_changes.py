@@ -326,19 +326,23 @@ def _criterion_may_pass(vehicle, arrays: RoadArrays, i: int, route: int, fire: i
     plan_routes = (ego_routes - {ego_route}) if ego_leaves else {ego_route}
     ego_gone = route not in plan_routes
     gone = [k for k, r in (leaving or {}).items() if r == route] + ([ego_i] if ego_gone else [])
-    _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
+    limit = -arrays.braking_limit(vehicle)
+    # The criterion passes if any of the followers' accelerations below is within the limit: each is
+    # looked at only while none before it was. A NaN passes nothing, and a NaN first one fails it all.
     rear_then, braking = arrays.follower_at(i, route, t, exclude=gone)
+    if braking >= limit or braking != braking:
+        return braking == braking
     if rear_then is not None and rear_then != ego_i and may_leave(arrays.objects[rear_then], arrays, fire, dt):
-        braking = max(braking, arrays.follower_at(i, route, t, exclude=gone + [rear_then])[1])
+        if arrays.follower_at(i, route, t, exclude=gone + [rear_then])[1] >= limit:
+            return True
+    _, new_rear = arrays.neighbours(i, route, exclude=(ego_i,) if ego_gone else ())
     if new_rear == ego_i:  # or after the ego's most yielding plan
         v_e = arrays.speed[ego_i]
         t_brake = min(t, v_e / ego_braking)
         x_e = arrays.x[ego_i] + v_e * t_brake - 0.5 * ego_braking * t_brake ** 2
-        braking = max(braking, arrays.follower_idm(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
-                                                   arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i], True))
-    elif today:
-        braking = max(braking, arrays.idm_behind(new_rear, i))
-    return braking >= -arrays.braking_limit(vehicle)
+        return arrays.follower_idm(v_e - ego_braking * t_brake, arrays.target_speed[ego_i],
+                                   arrays.x[i] + arrays.speed[i] * t - x_e, arrays.speed[i], True) >= limit
+    return today and arrays.idm_behind(new_rear, i) >= limit
 
 
 def branch_change(v, arrays: RoadArrays, i, ego_i, ego_routes, target_lane, switch, targets, alternatives,
