@@ -216,6 +216,7 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     (["--workers", "0", "--out", "x"], "workers"),
     (["--batch-size", "0", "--out", "x"], "batch-size"),
     (["--target-update-every", "0", "--out", "x"], "target-update-every"),
+    (["--rollout-steps", "0", "--out", "x"], "rollout-steps"),
     (["--intervention-penalty", "-1", "--out", "x"], "intervention-penalty"),
     (["--intervention-penalty", "nan", "--out", "x"], "intervention-penalty"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
