@@ -47,10 +47,10 @@ class SACDConfig:
     # shielding"). 0, the paper's Algorithm 1, stores the executed action alone.
     intervention_penalty: float = 0.0
     # Env steps each worker takes per round, sampling its actions from its own copy of the actor, sent at the
-    # round's start: the actions lag the learner by up to this many steps. 1 is the paper's (the latest policy
-    # at every step); longer rounds even out the workers' uneven step times over the round, while the learner's
-    # updates share the cores. On 2 cores, 4 gave 1.28x the env steps per second of 1, and 8 or 16 no more
-    # (benchmarks/bench_training.py, docs/agents.md).
+    # round's start. With an update every 4 steps and 2 workers, a round of 4 holds 2 gradient steps: an action
+    # is at most 2 of them behind the learner (1 with rounds of 1 step, the paper's acting). Longer rounds even
+    # out the workers' uneven step times, while the learner's updates share the cores. On 2 cores, 4 gave 1.28x
+    # the env steps per second of 1, and 8 or 16 no more (benchmarks/bench_training.py, docs/agents.md).
     rollout_steps: int = 4
 
     def __post_init__(self) -> None:
