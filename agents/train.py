@@ -331,7 +331,9 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             left = cfg.steps - run.step
             steps = [max(0, min(s.rollout_steps, left - w * s.rollout_steps)) for w in range(cfg.workers)]
             uniform = run.step < s.start_steps  # the uniform warm-up ends at a round's end
-            layers = [None if sent[w] == version or uniform else model.actor_layers() for w in range(cfg.workers)]
+            stale = [w for w in range(cfg.workers) if sent[w] != version and not uniform]
+            actor = model.actor_layers() if stale else None  # sent only to the workers whose copy is old
+            layers = [actor if w in stale else None for w in range(cfg.workers)]
             envs.rollout_async(steps, layers, uniform)
             sent = [version if layers[w] is not None else sent[w] for w in range(cfg.workers)]
             # The gradient steps due in this round run while the workers simulate it.
