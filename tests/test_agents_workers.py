@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("torch")
 
 from agents.sacd import SACD, SACDConfig  # noqa: E402
-from agents.workers import EnvSpec, EnvWorkers, Evaluator  # noqa: E402
+from agents.workers import EnvSpec, EnvWorkers, Evaluator, run_episodes  # noqa: E402
 from shieldopt import seeds  # noqa: E402
 
 AGENTS = Path(__file__).resolve().parents[1] / "agents"
@@ -166,3 +166,14 @@ def test_a_shielded_episode_replays_decision_for_decision():
     worker.close()
     result = replay(spec, seed, actions, last=0)
     assert [d["executed"] for d in result["decisions"]] == executed
+
+
+def test_run_episodes_shows_every_step_to_its_hook():
+    """run_episodes' on_step sees each step's action and info: as many calls as the records' lengths."""
+    env = EnvSpec("easy").make()
+    seen = []
+    records = run_episodes(lambda obs: 3, env, [11, 12], on_step=lambda action, info: seen.append((action, info["speed"])))
+    env.close()
+    assert len(seen) == sum(r["length"] for r in records) > 0
+    assert {a for a, _ in seen} == {3}
+    assert sum(v for _, v in seen) == pytest.approx(sum(r["speed_sum"] for r in records))
