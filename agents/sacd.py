@@ -193,11 +193,6 @@ class SACD(nn.Module):
         self.q1_target.load_state_dict(self.q1.state_dict())
         self.q2_target.load_state_dict(self.q2.state_dict())
 
-    def actor_layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """The actor's weights as numpy arrays, for an env worker's MLPActor."""
-        return [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
-                for m in self.actor if isinstance(m, nn.Linear)]
-
     def probabilities(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.actor(obs)
         return F.softmax(logits, -1), F.log_softmax(logits, -1)

@@ -42,6 +42,7 @@ import torch
 import shieldopt
 from shieldopt import seeds as seed_streams
 from shieldopt.io import atomic_write_json, atomic_write_text
+from shieldopt.policy import actor_layers
 from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS
 
 from agents import checkpoint
@@ -332,7 +333,7 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             steps = [max(0, min(s.rollout_steps, left - w * s.rollout_steps)) for w in range(cfg.workers)]
             uniform = run.step < s.start_steps  # the uniform warm-up ends at a round's end
             stale = [w for w in range(cfg.workers) if sent[w] != version and not uniform]
-            actor = model.actor_layers() if stale else None  # sent only to the workers whose copy is old
+            actor = actor_layers(model.state_dict()) if stale else None  # only to the workers whose copy is old
             layers = [actor if w in stale else None for w in range(cfg.workers)]
             envs.rollout_async(steps, layers, uniform)
             sent = [version if layers[w] is not None else sent[w] for w in range(cfg.workers)]

@@ -31,6 +31,7 @@ import gymnasium
 import numpy as np
 
 from shieldopt import seeds as seed_streams
+from shieldopt.policy import MLPPolicy
 from shieldopt.scenario import DEFAULT_BOUNDS
 
 
@@ -120,30 +121,6 @@ class Step:
     reset_obs: np.ndarray | None = None
 
 
-class MLPActor:
-    """A softmax policy's forward pass in numpy: what an env worker samples its own actions from, without torch.
-
-    `layers`: [(W, b), ...] float32 arrays of an MLP with ReLU between its layers (SACD.actor_layers).
-    """
-
-    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]]) -> None:
-        self.layers = layers
-
-    def probabilities(self, obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, np.float32).reshape(-1)
-        for i, (w, b) in enumerate(self.layers):
-            x = w @ x + b
-            if i < len(self.layers) - 1:
-                x = np.maximum(x, 0.0)
-        z = x.astype(np.float64)
-        p = np.exp(z - z.max())
-        return p / p.sum()
-
-    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> int:
-        p = self.probabilities(obs)
-        return int(rng.choice(len(p), p=p))
-
-
 # The stream, beside an episode's seed, of the actions a worker samples in that episode (rollout).
 ACTION_STREAM = 7
 
@@ -156,7 +133,7 @@ class _Local:
         self.actions: list[int] = []  # the episode's proposed actions: with its seed, they replay it
         self.record_crashes = spec.shield != "none"  # a shielded run's collision is one to trace
         self.n_actions = int(self.env.action_space.n)
-        self.actor: MLPActor | None = None
+        self.actor: MLPPolicy | None = None
         self.obs: np.ndarray | None = None
         self.rng: np.random.Generator | None = None
 
@@ -181,9 +158,9 @@ class _Local:
 
     def rollout(self, n: int, layers: list | None, uniform: bool) -> list[tuple[int, Step]]:
         """n steps with actions this worker samples: uniformly, or from the actor (`layers`, if given,
-        replace the one it holds). Returns (proposed action, transition) per step."""
+        replace the one it holds: shieldopt.policy.actor_layers). Returns (proposed action, transition) per step."""
         if layers is not None:
-            self.actor = MLPActor(layers)
+            self.actor = MLPPolicy(layers)
         if not uniform and self.actor is None:
             raise ValueError("a rollout from the actor before the worker was sent one")
         out = []

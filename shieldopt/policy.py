@@ -101,6 +101,17 @@ class MLPPolicy:
                 np.maximum(x, 0.0, out=x)
         return x[0] if single else x
 
+    def probabilities(self, obs: np.ndarray) -> np.ndarray:
+        """(n_actions,) softmax of one observation's logits: the stochastic policy a training worker samples."""
+        z = self.logits(np.asarray(obs, np.float64).reshape(-1))
+        p = np.exp(z - z.max())
+        return p / p.sum()
+
+    def sample(self, obs: np.ndarray, rng: np.random.Generator) -> int:
+        """An action drawn from `probabilities(obs)`."""
+        p = self.probabilities(obs)
+        return int(rng.choice(len(p), p=p))
+
     def act(self, obs: np.ndarray) -> int:
         """The most probable action; a NaN or infinite observation raises ValueError."""
         x = np.asarray(obs, np.float64)

@@ -110,16 +110,16 @@ def test_a_replaced_proposal_is_also_learnt_from_with_the_penalty(tmp_path, pena
 
 
 def test_the_workers_numpy_actor_gives_the_learners_probabilities():
-    """An env worker samples from MLPActor, a numpy copy of the actor: the same distribution as torch's."""
+    """An env worker samples from shieldopt's MLPPolicy, a numpy copy of the actor: the same distribution as torch's."""
     import torch
 
-    from agents.workers import MLPActor
+    from shieldopt.policy import MLPPolicy, actor_layers
 
     torch.manual_seed(3)
     model = SACD(25, 5, SACDConfig())
     obs = np.random.default_rng(0).normal(size=(20, 25)).astype(np.float32)
     expected, _ = model.probabilities(torch.from_numpy(obs))
-    actor = MLPActor(model.actor_layers())
+    actor = MLPPolicy(actor_layers(model.state_dict()))
     got = np.stack([actor.probabilities(o) for o in obs])
     assert np.allclose(got, expected.detach().numpy(), atol=1e-6)
     assert np.allclose(got.sum(axis=1), 1.0)
