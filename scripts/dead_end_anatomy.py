@@ -1,7 +1,7 @@
 """Where the optimisation shield's dead ends come from: the failing object and roll-out of each one.
 
     python scripts/dead_end_anatomy.py [--mode hard] [--episodes 20] [--seed 0] [--policy rule]
-                                       [--drivers nominal|family|family-clear] [--bounds family-clear]
+                                       [--drivers nominal|family|family-clear|family-safe] [--bounds family-clear]
                                        [--out FILE.json] [--markdown FILE.md]
 
 Runs the policy under the optimisation shield (T_n = 7) on `shieldopt verify`'s episodes for
@@ -38,13 +38,10 @@ from shieldopt.model import ego_final_speed, terminal_offset, terminal_speed
 from shieldopt.plan import stopping_distance
 from shieldopt.predictor import IDLE
 from shieldopt.provenance import provenance
-from shieldopt.scenario import DEFAULT_BOUNDS
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS
 from shieldopt.shield import Shield
 from shieldopt.verify import episode_seeds, load_policy
 from shieldopt.wrapper import ShieldWrapper
-
-DRIVERS = ("nominal", "family", "family-clear")
-BOUNDS = ("family", "family-clear", "nominal")
 
 
 def rollout_names(snap) -> list[str]:
@@ -158,8 +155,8 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0, help="verify's seed stream (shieldopt verify --seed)")
     p.add_argument("--policy", default="rule", help="safe-sacd | rule | idle | random | faster | PATH")
-    p.add_argument("--drivers", default="nominal", choices=DRIVERS)
-    p.add_argument("--bounds", default=DEFAULT_BOUNDS, choices=BOUNDS)
+    p.add_argument("--drivers", default="nominal", choices=DRIVER_KINDS)
+    p.add_argument("--bounds", default=DEFAULT_BOUNDS, choices=BOUND_KINDS)
     p.add_argument("--out", type=Path)
     p.add_argument("--markdown", type=Path)
     args = p.parse_args(argv)

@@ -71,10 +71,12 @@ def build_parser() -> argparse.ArgumentParser:
     verify.add_argument("--horizon", type=_positive_int, default=7, help="prediction horizon T_n (default: 7)")
     verify.add_argument("--drivers", choices=list(DRIVER_KINDS), default="nominal",
                         help="the HDVs' parameters: highway-env's (nominal) or drawn per vehicle from the "
-                             "family of SPEC §6.3 (default: nominal)")
+                             "family of SPEC §6.3, whose MOBIL also keeps clear (family-clear) or also enters "
+                             "only where braking can stop every car in time (family-safe) (default: nominal)")
     verify.add_argument("--bounds", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS,
                         help="whom the shield's certificates hold for: family-clear (every driver in the family's "
-                             "box whose MOBIL keeps clear of the ego), family (the whole box) or nominal "
+                             "box whose MOBIL keeps clear of the ego), family-safe (those of them that also enter "
+                             "only where braking can stop every car in time), family (the whole box) or nominal "
                              f"(highway-env's driver) (default: {DEFAULT_BOUNDS})")
     verify.add_argument("--policy", default="safe-sacd", metavar="safe-sacd|rule|idle|random|faster|PATH",
                         help="the shipped trained Safe SACD agent, the rule-based driver, a scripted policy, a weights file (.npz) "

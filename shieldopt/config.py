@@ -116,7 +116,8 @@ SETTINGS: dict[str, Setting] = {
                                 "true or false"),
     "drivers": Setting("nominal", "HDV parameters: highway-env's defaults, or drawn per vehicle from "
                        "shieldopt.traffic.DRIVER_FAMILY at spawn (family-clear: the same drivers, whose MOBIL "
-                       "never changes onto a lane beside a car it would overlap)", lambda v: v in scenario.DRIVER_KINDS,
+                       "never changes onto a lane beside a car it would overlap; family-safe: those drivers, who also enter "
+                       "a lane only where braking can stop every car in time)", lambda v: v in scenario.DRIVER_KINDS,
                        f"one of {list(scenario.DRIVER_KINDS)}"),
     "fast_simulation": Setting(True, "simulate with shieldopt.fastsim's float physics (the same episodes)",
                                _is_bool, "true or false"),

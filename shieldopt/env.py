@@ -114,7 +114,8 @@ class MergeEnv(AbstractEnv):
                                       hdv_class=FastMergeHDV if fast else MergeHDV)
         for v in self.road.vehicles[1:]:
             v.retry_stopped_merge = c["retry_stopped_merge"]
-            v.keeps_clear = c["drivers"] == "family-clear"  # draws nothing: the same drivers as "family"
+            v.keeps_clear = c["drivers"] in ("family-clear", "family-safe")  # draws nothing: the same drivers as "family"
+            v.safe_entries = c["drivers"] == "family-safe"
         if c["drivers"] != "nominal":  # drawn after the spawn, so a seed places the same traffic either way
             sample_drivers(self.road.vehicles[1:], self.np_random)
         self.ego_start_lane = scenario.lane_number(self.vehicle.lane_index)

@@ -42,7 +42,7 @@ from highway_env.vehicle.objects import Obstacle
 
 from shieldopt import physics, scenario
 from shieldopt.compiled import compile_functions
-from shieldopt.physics import OWN_STANDSTILL, SYMBOLIC, DriverBounds, refuses_change
+from shieldopt.physics import OWN_STANDSTILL, SYMBOLIC, DriverBounds, refuses_change, refuses_unsafe_entry
 
 # highway-env's controller and IDM constants, read from the installed classes.
 KP_A = ControlledVehicle.KP_A
@@ -504,9 +504,12 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
         if keeps_clear:  # the change waits while the ego, on the target lane, is alongside
             ego_on_target = (ca.fabs(ego[1] - _route_centre_y(g, ego[0], q["target_route"]))
                              < g.on_lane_reach - KEEP_CLEAR_LANE_MARGIN)
-            refused = ca.logic_and(ca.logic_and(q["keeps_clear"] > 0.5, ego_on_target),
-                                   refuses_change(SYMBOLIC, ego[0] - me[0], q["length"], VEHICLE_LENGTH,
-                                                  KEEP_CLEAR_GAP_MARGIN))
+            too_near = refuses_change(SYMBOLIC, ego[0] - me[0], q["length"], VEHICLE_LENGTH, KEEP_CLEAR_GAP_MARGIN)
+            if spec.bounds.safe_entries:  # nor where braking could not stop the one behind in time
+                too_near = ca.logic_or(too_near, refuses_unsafe_entry(
+                    SYMBOLIC, ego[0] - me[0], q["length"], VEHICLE_LENGTH, ca.fmax(me[3], 0.0), ca.fmax(ego[3], 0.0),
+                    KEEP_CLEAR_GAP_MARGIN))
+            refused = ca.logic_and(ca.logic_and(q["keeps_clear"] > 0.5, ego_on_target), too_near)
             started = ca.logic_or(s_sym[e0 + 4 * n + i] > 0.5, ca.logic_and(started, ca.logic_not(refused)))
             started_flags.append(ca.if_else(started, 1.0, 0.0))
         target = ca.if_else(started, q["target_route"], q["origin_route"])
@@ -652,7 +655,8 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: 
     lateral clearances between those boxes; a_ego: (M,) ego accelerations applied;
     terminal: final ego speed and x, then each object's final speed and x_j − x_e;
     dy_target: (N+1,) each object's final lateral offset from the ego's target route;
-    moving, lane_y, ego_lane_y, heading_to_ego_route: see build_final.
+    moving, lane_y, ego_lane_y, heading_to_ego_route: see build_final; waiting: (N+1,) 1 for a
+    neighbour whose change onto the ego's route is still held back by the keeps-clear rule at the end.
     """
     n, T, M = spec.n_neighbours, spec.horizon, spec.n_steps
     nz = 4 * (n + 1)
@@ -668,9 +672,16 @@ def build_rollout(spec: ModelSpec, step: ca.Function, final: ca.Function, name: 
         dys.append(dy)
         a_ego.append(acc)
     ends = final(s[:nz], p)
+    # The changes onto the ego's route still waiting at the end (the keeps-clear rule holds them back).
+    if keeps_clear_model(spec):
+        heading = ends[final.name_out().index("heading_to_ego_route")]
+        waiting = ca.vertcat(heading[:n] * (1 - s[nz + 4 * n:nz + 5 * n]), 0.0)
+    else:
+        waiting = ca.DM.zeros(n + 1)
     return ca.Function(name, [z0, p, u],
-                       [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego), *ends],
-                       ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego"] + final.name_out())
+                       [ca.horzcat(*traj), ca.horzcat(*gaps), ca.horzcat(*dys), ca.vertcat(*a_ego), *ends,
+                        ca.densify(waiting)],
+                       ["z0", "p", "u"], ["traj", "gaps", "dy", "a_ego"] + final.name_out() + ["waiting"])
 
 
 def _lane_distances(g: Geometry, state):
@@ -826,6 +837,7 @@ class Prediction:
     terminal: np.ndarray  # final ego speed, ego x, then (speed, x_j - x_ego) per object
     dy_target: np.ndarray  # (N+1,) final lateral offsets from the ego's target route [m]
     heading_to_ego_route: np.ndarray | None = None  # (N+1,) changing onto the ego's target route (build_final)
+    waiting: np.ndarray | None = None  # (N+1,) of those, the ones the keeps-clear rule still holds back (build_rollout)
     moving: np.ndarray | None = None  # (N+1,) present, uncrashed neighbours (build_final)
     lane_y: np.ndarray | None = None  # (N+1,) centre y of each neighbour's target lane at the end (build_final)
     ego_lane_y: float = 0.0  # centre y of the ego's target route at the end
@@ -838,12 +850,12 @@ class Prediction:
 
 
 def split_rollouts(outs, k: int, n_objects: int, m: int) -> list[Prediction]:
-    traj, gaps, dy, a_ego, terminal, dy_target, moving, lane_y, ego_lane_y, heading = (np.asarray(o) for o in outs)
+    traj, gaps, dy, a_ego, terminal, dy_target, moving, lane_y, ego_lane_y, heading, waiting = (np.asarray(o) for o in outs)
     return [Prediction(traj=traj[:, c * (m + 1):(c + 1) * (m + 1)].reshape(n_objects, 4, m + 1),
                        gaps=gaps[:, c * m:(c + 1) * m], dy=dy[:, c * m:(c + 1) * m],
                        a_ego=a_ego[:, c], terminal=terminal[:, c], dy_target=dy_target[:, c],
                        moving=moving[:, c] > 0.5, lane_y=lane_y[:, c], ego_lane_y=float(ego_lane_y[0, c]),
-                       heading_to_ego_route=heading[:, c] > 0.5)
+                       heading_to_ego_route=heading[:, c] > 0.5, waiting=waiting[:, c] > 0.5)
             for c in range(k)]
 
 

@@ -11,7 +11,9 @@ of it is `shieldopt.recheck`, which runs highway-env's own code.
 * `idm_bounds`: the lowest and the highest IDM acceleration over every driver
   whose parameters lie in a `DriverBounds` box (SPEC §6.3), by interval arithmetic;
 * `refuses_change`: the keeps-clear rule, MOBIL refusing a change that leaves its new
-  leader or follower within KEEP_CLEAR_GAP, bumper to bumper (`traffic.MergeHDV`).
+  leader or follower within KEEP_CLEAR_GAP, bumper to bumper (`traffic.MergeHDV`);
+* `refuses_unsafe_entry`: the safe-entry rule, refusing a change after which the driver or its new
+  follower could not stop in time if the car ahead braked as hard as it can.
 """
 
 from __future__ import annotations
@@ -27,6 +29,12 @@ IDM_DELTA = IDMVehicle.DELTA
 # Where a standstill distance is a driver's own (a `DriverBounds` box's range), not a fixed one.
 OWN_STANDSTILL = -1.0
 KEEP_CLEAR_GAP = 1.0  # [m] the bumper gap a keeps-clear driver leaves to its new leader and follower
+# The safe-entry rule's braking (refuses_unsafe_entry) [m/s²]: the car ahead may brake at highway-env's
+# physical limit ACC_MAX; the driver itself as a follower brakes as hard, a new follower it cuts in front
+# of is relied on for less, so that the ego's braking continuation (shieldopt.plan) is covered.
+ENTRY_LEADER_BRAKING = 6.0
+ENTRY_OWN_BRAKING = 6.0
+ENTRY_FOLLOWER_BRAKING = 5.0
 
 
 class _Numeric:
@@ -80,6 +88,9 @@ class DriverBounds:
     target_speed: tuple[float, float]  # desired speed, before the lane's speed limit caps it [m/s]
     # Whether every driver also keeps clear (`refuses_change`): the family-clear drivers' box.
     keeps_clear: bool = False
+    # Whether every driver also enters a lane only where braking can still stop every car in time
+    # (`refuses_unsafe_entry`): the family-safe drivers' box (it keeps clear too).
+    safe_entries: bool = False
 
     @classmethod
     def of(cls, family: dict) -> "DriverBounds":
@@ -87,8 +98,8 @@ class DriverBounds:
         return cls(**{name.lower(): (float(lo), float(hi)) for name, (lo, hi) in family.items()})
 
     def ranges(self) -> dict[str, tuple[float, float]]:
-        """The parameter ranges, by name (everything but `keeps_clear`)."""
-        return {name: r for name, r in asdict(self).items() if name != "keeps_clear"}
+        """The parameter ranges, by name (everything but the rules `keeps_clear` and `safe_entries`)."""
+        return {name: r for name, r in asdict(self).items() if name not in ("keeps_clear", "safe_entries")}
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in self.ranges().items():
@@ -103,7 +114,8 @@ class DriverBounds:
                    for name, (lo, hi) in self.ranges().items())
 
     def to_dict(self) -> dict:
-        return {**{name: list(r) for name, r in self.ranges().items()}, "keeps_clear": self.keeps_clear}
+        return {**{name: list(r) for name, r in self.ranges().items()}, "keeps_clear": self.keeps_clear,
+                "safe_entries": self.safe_entries}
 
 
 def not_zero(ops, v):
@@ -195,6 +207,22 @@ def refuses_change(ops, along, length: float, other_length, margin: float = 0.0)
     would be KEEP_CLEAR_GAP or less. `margin` [m] narrows the refusal: the model refuses only
     where a position it knows within `margin` makes the change impossible."""
     return ops.fabs(along) <= (length + other_length) / 2 + KEEP_CLEAR_GAP - margin
+
+
+def refuses_unsafe_entry(ops, along, length: float, other_length, v_me, v_other, margin: float = 0.0):
+    """Whether a safe-entry driver of `length` at speed `v_me` refuses a change that puts another vehicle
+    at `v_other` `along` metres ahead of it (negative: behind), centre to centre along the new lane.
+
+    It enters only with more than KEEP_CLEAR_GAP to spare beyond what braking needs, RSS's safe
+    distance: behind a new leader that may brake at ENTRY_LEADER_BRAKING, it can stop braking at
+    ENTRY_OWN_BRAKING; in front of a new follower, that one can stop braking at ENTRY_FOLLOWER_BRAKING
+    if the driver itself brakes at ENTRY_LEADER_BRAKING. `margin` [m] narrows the refusal, as in
+    `refuses_change`.
+    """
+    gap = ops.fabs(along) - (length + other_length) / 2
+    behind_it = v_me * v_me / (2 * ENTRY_OWN_BRAKING) - v_other * v_other / (2 * ENTRY_LEADER_BRAKING)
+    in_front = v_other * v_other / (2 * ENTRY_FOLLOWER_BRAKING) - v_me * v_me / (2 * ENTRY_LEADER_BRAKING)
+    return gap <= ops.if_else(along > 0, behind_it, in_front) + KEEP_CLEAR_GAP - margin
 
 
 def largest_desired_gap(box: DriverBounds, v: float, dv: float) -> float:

@@ -36,8 +36,10 @@ guarantee, and each assumption is a way for the backup to fail:
   start are left to IDM, and a crashed leader stops faster than b_j;
 * nothing changes lanes towards the ego after the horizon: a possible cut-in
   whose MOBIL firing only the one-step-longer window reaches fails the backup
-  (cause "cut_in"); with keeps-clear bounds (the default) no driver changes onto
-  a lane where it would be alongside the ego;
+  (cause "cut_in"); with keeps-clear bounds no driver changes onto a lane where it
+  would be alongside the ego, and with safe-entry bounds ("family-safe") a change still
+  held back at the end starts only where braking can stop both cars in time
+  (physics.refuses_unsafe_entry), so it asks no terminal condition while it waits;
 * the bound on the unmodelled vehicles (any acceleration IDM can command) widens
   with every step of the window: a follower's highest speed rises by its largest
   acceleration each step (cause "unmodelled");

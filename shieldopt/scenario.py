@@ -15,11 +15,13 @@ MODES: dict[str, tuple[int, int]] = {
     "hard": (13, 15),
 }
 # HDV parameters: highway-env's defaults, or drawn per vehicle (SPEC §6.3); "family-clear": the family's
-# parameters, and MOBIL also refuses a change whose new leader or follower it would overlap (traffic.MergeHDV).
-DRIVER_KINDS = ("nominal", "family", "family-clear")
+# parameters, and MOBIL also refuses a change whose new leader or follower it would overlap (traffic.MergeHDV);
+# "family-safe": those drivers, who also enter a lane only where braking can still stop every car in time.
+DRIVER_KINDS = ("nominal", "family", "family-clear", "family-safe")
 # Whom a shield's certificates hold for (ShieldSettings.drivers): every driver of the family's box, those of
-# them that keep clear (the drivers of "family-clear"), or the nominal one.
-BOUND_KINDS = ("family", "family-clear", "nominal")
+# them that keep clear (the drivers of "family-clear") or that also enter safely ("family-safe"), or the
+# nominal one.
+BOUND_KINDS = ("family", "family-clear", "family-safe", "nominal")
 # The default: the whole box admits drivers that change lanes onto the ego side by side, which no plan
 # escapes (results/shield/family_cut_ins.md); the claim is for those of them that keep clear.
 DEFAULT_BOUNDS = "family-clear"

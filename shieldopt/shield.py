@@ -49,7 +49,9 @@ KINDS = ("heuristic", "optimisation")
 HEURISTIC_NEIGHBOURS = 5  # N of the heuristic shield (the optimisation shield's: model.N_NEIGHBOURS)
 # The shield's `drivers` setting: the box of driver parameters its predictions bound (None: read each HDV's own).
 DRIVER_BOUNDS = {"family": DriverBounds.of(DRIVER_FAMILY),
-                 "family-clear": replace(DriverBounds.of(DRIVER_FAMILY), keeps_clear=True), "nominal": None}
+                 "family-clear": replace(DriverBounds.of(DRIVER_FAMILY), keeps_clear=True),
+                 "family-safe": replace(DriverBounds.of(DRIVER_FAMILY), keeps_clear=True, safe_entries=True),
+                 "nominal": None}
 assert tuple(DRIVER_BOUNDS) == scenario.BOUND_KINDS
 ACTIONS = tuple(scenario.ACTIONS)
 # [m] A dead end's vehicle whose position differs from every branch of the plan's prediction by
@@ -175,6 +177,8 @@ class Shield:
                                    lateral_margin=self.settings.lateral_margin,
                                    bounds=DRIVER_BOUNDS[self.settings.drivers])
         self._qps: dict[int, CompactMarginQP] | None = None
+        bounds = DRIVER_BOUNDS[self.settings.drivers]
+        self._safe_entries = bounds is not None and bounds.safe_entries
         self.steps = 0
         self._plan: Plan | None = None  # the last certified plan (optimisation shield)
         self._rollouts: dict[int, Prediction] = {}  # this decision's roll-out of each candidate's result
@@ -346,6 +350,11 @@ class Shield:
         stop_e = v_e ** 2 / (2 * -s.a_min)
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
+        if heading is not None and pred.waiting is not None and self._safe_entries:
+            # A change that the rule still holds back starts only where braking can stop both cars in
+            # time (physics.refuses_unsafe_entry): the stop is then safe when it comes, as for a car
+            # still on its own lane.
+            heading = [h and not w for h, w in zip(heading, pred.waiting.tolist())]
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
         slack, constrained = [], []
         for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),

@@ -28,7 +28,7 @@ from highway_env.vehicle.controller import MDPVehicle
 
 from shieldopt import scenario
 from shieldopt.fastsim import FastControlledVehicle, FastIDMVehicle
-from shieldopt.physics import NUMERIC, refuses_change
+from shieldopt.physics import NUMERIC, refuses_change, refuses_unsafe_entry
 
 MERGE_STANDSTILL_DISTANCE = MDPVehicle.LENGTH + 1.0  # [m] centre to centre: a 1 m bumper gap
 
@@ -41,6 +41,9 @@ class MergeHDV(IDMVehicle):
     # one with the two cars side by side (scripts/family_cut_ins.py). A keeps_clear driver also
     # refuses a change that leaves less than KEEP_CLEAR_GAP to its new leader or follower (drivers="family-clear").
     keeps_clear: bool = False
+    # A safe_entries driver also refuses one after which it, or its new follower, could not stop in
+    # time if the car ahead braked at ACC_MAX (physics.refuses_unsafe_entry; drivers="family-safe").
+    safe_entries: bool = False
 
     def mobil(self, lane_index) -> bool:
         if self.keeps_clear and not self.clear_of(lane_index):
@@ -48,11 +51,19 @@ class MergeHDV(IDMVehicle):
         return super().mobil(lane_index)
 
     def clear_of(self, lane_index) -> bool:
-        """Whether the new leader and follower on `lane_index` are more than KEEP_CLEAR_GAP away, bumper to bumper."""
+        """Whether the new leader and follower on `lane_index` are more than KEEP_CLEAR_GAP away, bumper to
+        bumper, and with `safe_entries` far enough for braking to stop either in time."""
         lane = self.road.network.get_lane(lane_index)
-        return not any(other is not None and refuses_change(NUMERIC, self.lane_distance_to(other, lane), self.LENGTH,
-                                                            other.LENGTH)
-                       for other in self.road.neighbour_vehicles(self, lane_index))
+        for other in self.road.neighbour_vehicles(self, lane_index):
+            if other is None:
+                continue
+            along = self.lane_distance_to(other, lane)
+            if refuses_change(NUMERIC, along, self.LENGTH, other.LENGTH):
+                return False
+            if self.safe_entries and refuses_unsafe_entry(NUMERIC, along, self.LENGTH, other.LENGTH,
+                                                          max(float(self.speed), 0.0), max(float(other.speed), 0.0)):
+                return False
+        return True
 
     def change_lane_policy(self) -> None:
         super().change_lane_policy()

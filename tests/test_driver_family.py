@@ -111,6 +111,41 @@ def test_a_family_driver_cuts_into_the_egos_box_where_the_nominal_driver_does_no
     assert driver.mobil(ego.lane_index) is False
 
 
+def test_a_safe_entry_driver_refuses_a_cut_in_it_could_not_stop_from():
+    # A soft driver at 25 m/s, 20 m behind a slow ego on the next lane, closing on a slower car: MOBIL
+    # and the keeps-clear rule let it change behind the ego, where it would need 25²/12 − 10²/12 = 44 m
+    # to stop if the ego braked hard. A safe-entry driver (drivers="family-safe") refuses.
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.controller import ControlledVehicle
+
+    from shieldopt.traffic import MergeHDV
+
+    road = Road(network=RoadNetwork.straight_road_network(lanes=2, length=1000), np_random=np.random.default_rng(0))
+    lane0, lane1 = (road.network.get_lane(("0", "1", k)) for k in (0, 1))
+    ego = ControlledVehicle(road, lane0.position(320.0, 0.0), speed=10.0, target_speed=10.0)
+    driver = MergeHDV(road, lane1.position(300.0, 0.0), speed=25.0, target_speed=28.0)
+    slow_leader = IDMVehicle(road, lane1.position(312.0, 0.0), speed=5.0)  # braking hard for it: MOBIL gains by changing
+    road.vehicles.extend([ego, driver, slow_leader])
+    soft = {"TIME_WANTED": 0.5, "DISTANCE_WANTED": 7.0, "COMFORT_ACC_MAX": 1.0, "COMFORT_ACC_MIN": -1.0,
+            "POLITENESS": 0.0, "LANE_CHANGE_MIN_ACC_GAIN": 0.0, "LANE_CHANGE_MAX_BRAKING_IMPOSED": 5.0}
+    for name, value in soft.items():
+        setattr(driver, name, value)
+    driver.keeps_clear = True
+    assert driver.mobil(ego.lane_index) is True  # family-clear: a length and KEEP_CLEAR_GAP apart is enough
+    driver.safe_entries = True
+    assert driver.mobil(ego.lane_index) is False
+
+
+def test_family_safe_drivers_are_the_family_drivers_entering_safely():
+    clear, safe = (shieldopt.make_env("hard", seed=4, drivers=kind) for kind in ("family-clear", "family-safe"))
+    for env in (clear, safe):
+        env.reset()
+    np.testing.assert_array_equal(_parameters(clear), _parameters(safe))
+    assert all(v.keeps_clear and v.safe_entries for v in safe.unwrapped.road.vehicles[1:])
+    assert not any(v.safe_entries for v in clear.unwrapped.road.vehicles[1:])
+
+
 def test_family_clear_drivers_are_the_family_drivers_keeping_clear():
     family, clear = (shieldopt.make_env("hard", seed=4, drivers=kind) for kind in ("family", "family-clear"))
     for env in (family, clear):

@@ -702,6 +702,60 @@ def test_the_keeps_clear_rule_is_the_same_in_the_model_and_in_traffic():
         assert physics.refuses_change(NUMERIC, d, 5.0, 5.0) == (abs(d) <= 5.0 + KEEP_CLEAR_GAP)
 
 
+def test_the_safe_entry_rule_is_the_same_in_the_model_and_in_traffic():
+    # physics.refuses_unsafe_entry serves MergeHDV.clear_of (numeric) and the roll-out (symbolic).
+    along, v_me, v_other = ca.SX.sym("along"), ca.SX.sym("v_me"), ca.SX.sym("v_other")
+    symbolic = ca.Function("refuses", [along, v_me, v_other],
+                           [physics.refuses_unsafe_entry(SYMBOLIC, along, 5.0, 5.0, v_me, v_other, 0.25)])
+    rng = np.random.default_rng(3)
+    refused = 0
+    for d, a, b in zip(rng.uniform(-60, 60, 2000), rng.uniform(0, 32, 2000), rng.uniform(0, 32, 2000)):
+        numeric = physics.refuses_unsafe_entry(NUMERIC, d, 5.0, 5.0, a, b, 0.25)
+        assert bool(float(symbolic(d, a, b))) == numeric
+        refused += numeric
+    assert 0 < refused < 2000
+    # Behind a car as fast, KEEP_CLEAR_GAP is all it asks; behind a standing one, its own braking distance.
+    assert not physics.refuses_unsafe_entry(NUMERIC, 5.0 + KEEP_CLEAR_GAP + 0.01, 5.0, 5.0, 20.0, 20.0)
+    assert physics.refuses_unsafe_entry(NUMERIC, 5.0 + 30.0, 5.0, 5.0, 20.0, 0.0)  # 20²/12 = 33.3 m needed
+    # In front of a faster follower, that one's braking distance at ENTRY_FOLLOWER_BRAKING.
+    assert physics.refuses_unsafe_entry(NUMERIC, -(5.0 + 10.0), 5.0, 5.0, 15.0, 25.0)
+
+
+def test_the_safe_entry_rule_covers_the_egos_braking_continuation(empty_env):
+    # A family-safe change that starts in front of the ego leaves it the gap its braking continuation
+    # needs behind a leader braking at ACC_MAX (the terminal condition's, Shield.terminal_slack), so a
+    # change still held back at the end of the horizon needs no terminal condition of its own.
+    from shieldopt.plan import stopping_distance
+    predictor = Predictor(7)
+    predictor.bind(empty_env)
+    spec = predictor.spec
+    for v in np.linspace(0.01, 40.0, 2000):
+        allowed = v * v / (2 * physics.ENTRY_FOLLOWER_BRAKING) + KEEP_CLEAR_GAP - KEEP_CLEAR_GAP_MARGIN
+        assert stopping_distance(v, -6.0, spec)[0] < allowed
+
+
+def test_a_safe_entry_driver_waits_to_cut_in_behind_the_ego_until_it_could_stop(empty_env):
+    # A car 20 m behind the ego on the next lane at 25 m/s, the ego at 10: behind it on the ego's lane
+    # it would need 25²/12 − 10²/12 = 44 m to stop if the ego braked hard. A family-clear driver
+    # changes (more than a length and KEEP_CLEAR_GAP apart); a family-safe one waits, and its change
+    # is still held back at the end of the horizon (Prediction.waiting).
+    env = empty_env
+    move_ego(env, ("b", "c", 1), 100.0, 10.0)
+    car = place(env, ("b", "c", 0), 80.0, 25.0, target_speed=25.0)
+    rolls = {}
+    for bounds in ("family-clear", "family-safe"):
+        predictor = Predictor(7, bounds=DRIVER_BOUNDS[bounds])
+        snap = predictor.snapshot(env)
+        change = neighbour_params(snap, car, snap.branch(False)[0])
+        assert (change["target_route"], change["keeps_clear"]) == (LOWER, 1.0)
+        rolls[bounds] = _upper_branch_roll_out(predictor, snap)
+    j = snap.neighbours.index(car)
+    ys = {b: r.traj[1 + j, 1] for b, r in rolls.items()}  # the car's y; the ego's lane is at y = 4
+    assert ys["family-clear"][-1] > 0.05 and not rolls["family-clear"].waiting[j]
+    assert np.all(np.abs(ys["family-safe"]) < 1e-9) and rolls["family-safe"].waiting[j]
+    assert rolls["family-safe"].heading_to_ego_route[j]
+
+
 @pytest.mark.parametrize("lane, bounds", [(("b", "c", 0), True), (scenario.MERGE_LANE, False)])
 def test_the_unmodelled_bound_counts_only_where_the_vehicle_can_reach_the_egos_side(empty_env, lane, bounds):
     # A stopped car 30 m ahead, unmodelled: on the ego's lane it bounds the gap; in the merge lane's

@@ -527,6 +527,27 @@ def _world(gap: float, dy: float, lane_y: float, m: int = 21) -> Prediction:
                       moving=np.array([True, False]), lane_y=np.array([lane_y, 8.0]), ego_lane_y=0.0)
 
 
+@pytest.mark.parametrize("drivers, waiting, constrained", [("family-clear", True, True), ("family-safe", True, False),
+                                                          ("family-safe", False, True)])
+def test_a_change_held_back_beside_the_ego_is_judged_by_its_rule(drivers, waiting, constrained):
+    # Hard 2665429834613058534, step 8 (rule-based driver): a car beside the ego, 0.2 m ahead and slower,
+    # changing onto the ego's lane in a cut-in branch, held back by the keeps-clear rule. Judged as a
+    # leader already in the lane, its bumper gap of -5 m fails the terminal condition: a dead end.
+    # A family-safe driver starts the change only where braking can stop both cars in time
+    # (physics.refuses_unsafe_entry), so while it waits it asks nothing; once started it counts.
+    shield = Shield("optimisation", drivers=drivers)
+    m = 21
+    pred = Prediction(traj=np.zeros((2, 4, m + 1)), gaps=np.array([[-5.0] * m, [1e9] * m]),
+                      dy=np.array([[2.0] * m, [5.0] * m]), a_ego=np.zeros(m),
+                      terminal=np.array([19.0, 0.0, 16.4, 0.2, 0.0, 1e9]), dy_target=np.array([-4.0, 50.0]),
+                      moving=np.array([True, False]), lane_y=np.array([4.0, 8.0]), ego_lane_y=4.0,
+                      heading_to_ego_route=np.array([True, False]), waiting=np.array([waiting, False]))
+    overlap = pred.dy < shield.settings.lateral_margin
+    slack, near = shield.terminal_slack(pred, overlap, stop_lead=37.9)  # the continuation's from 19 m/s
+    assert bool(near[0]) == constrained
+    assert slack[0] < -10  # what the leader's condition would ask
+
+
 @pytest.mark.parametrize("decided_by_the_version", [False, True])
 def test_a_lane_change_under_way_counts_the_nearer_world_where_either_world_overlaps(empty_env, decided_by_the_version):
     # README verify at N = 7, hard 8891217028645005422, step 113: a car standing in a queue, turned
