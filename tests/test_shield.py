@@ -487,7 +487,7 @@ def test_a_certificate_names_whom_it_holds_for_and_what_it_was_checked_on():
     env.reset()
     family, nominal = Shield("optimisation"), Shield("optimisation", drivers="nominal")
     cert = family.certify_action(env, 1).certificate.to_dict()
-    assert cert["drivers"] == "family-clear" and cert["branches"]["worlds"] == ["lower", "upper"]  # the default
+    assert cert["drivers"] == scenario.DEFAULT_BOUNDS and cert["branches"]["worlds"] == ["lower", "upper"]  # the default
     assert all(c["rule"] in BRANCH_RULES for v in cert["branches"]["cut_ins"] for c in v["changes"])
     bounds = family.describe()["driver_bounds"]
     assert bounds["time_wanted"] == [0.5, 2.0] and bounds["keeps_clear"] is True
@@ -569,10 +569,12 @@ def test_a_lane_change_under_way_counts_the_nearer_world_where_either_world_over
 
 def _rechecked_safe_sacd_decisions(mode: str, seed: int, decisions: int) -> list[tuple[dict, object]]:
     """The shipped Safe SACD's first decisions of an episode under the optimisation shield at N = 7, as
-    `shieldopt verify` runs it: each certificate with its re-check on highway-env's own models."""
+    `shieldopt verify` ran it when these episodes were traced (family-clear bounds, the default then;
+    the family-safe default drives them another way): each certificate with its re-check on
+    highway-env's own models."""
     from shieldopt.verify import load_policy
     policy = load_policy("safe-sacd")
-    shield = Shield("optimisation", 7, n_neighbours=7)
+    shield = Shield("optimisation", 7, n_neighbours=7, drivers="family-clear")
     margin = shield.settings.lateral_margin
     checked = []
     env = ShieldWrapper(shieldopt.make_env(mode), shield, on_decision=lambda env, d: checked.append(
