@@ -2,7 +2,7 @@
 
     python benchmarks/bench_shield.py [--states N] [--steps N] [--json] [--out FILE]
     python benchmarks/bench_shield.py --reference DIR [--states N] [--chunk K] [--json] [--out FILE]
-    (both: [--kinds heuristic,optimisation] [--horizons 3,7,9] [--drivers family-clear|family|nominal])
+    (both: [--kinds heuristic,optimisation] [--horizons 3,7,9] [--drivers family-clear|family-safe|family|nominal])
 
 States are sampled from hard-mode episodes of the random policy, two ways:
 run under the optimisation shield (T_n = 7), the states a shield meets in use,
@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     parser.add_argument("--kinds", default="heuristic,optimisation", help="shield kinds, comma-separated")
     parser.add_argument("--horizons", default="3,7,9", help="T_n values, comma-separated")
     # spelled out, not scenario.BOUND_KINDS: this script also runs on a --reference checkout's older shieldopt
-    parser.add_argument("--drivers", choices=("family-clear", "family", "nominal"),
+    parser.add_argument("--drivers", choices=("family-clear", "family-safe", "family", "nominal"),
                         help="this checkout's shield setting `drivers` (default: its default)")
     parser.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)  # a --reference worker
     args = parser.parse_args(argv)
