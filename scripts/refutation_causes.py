@@ -1,8 +1,8 @@
 """Why certificates are refuted: classify every refuted optimisation-shield certificate by cause.
 
     python scripts/refutation_causes.py [--episodes 30] [--seed 1] [--policy random] [--modes easy,medium,hard]
-                                        [--drivers nominal|family]
-                                        [--out FILE.json]
+                                        [--drivers nominal|family|family-clear|family-safe]
+                                        [--bounds family-clear|family-safe|family|nominal] [--out FILE.json]
 
 Runs the policy under the optimisation shield (T_n = 7) in every mode and
 re-checks each certified decision as `shieldopt verify` does. For a refuted
@@ -10,7 +10,11 @@ one it finds the object that gives the simulator's smallest gap and sorts the
 refutation into one cause:
   unmodelled    the object is not among the shield's modelled neighbours
   lane_change   a modelled neighbour whose lane or target lane in the simulation
-                differs from what the model held (MOBIL decided, or aborted, later)
+                differs from what the model held (MOBIL decided, or aborted, later);
+                `outside_claim` says whether the change, where it started, broke a rule the
+                shield's bounds declare for every driver (the keeps-clear gap, and with
+                family-safe bounds the safe-entry distance, to the ego): then the
+                certificate made no claim for that driver
   ego_lateral   the ego's own lateral motion differs (a lane change the ego aborted)
   longitudinal  same lanes as predicted: an IDM or controller mismatch
 """
@@ -28,6 +32,8 @@ import numpy as np
 import shieldopt
 from shieldopt.io import atomic_write_json
 from shieldopt.model import Geometry
+from shieldopt.physics import NUMERIC, refuses_change, refuses_unsafe_entry
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS
 from shieldopt.provenance import provenance
 from shieldopt.recheck import overlap_gap, recheck, simulate_plan
 from shieldopt.shield import Shield
@@ -64,12 +70,47 @@ def classify(env, shield: Shield, cert: dict) -> dict:
                      if hasattr(o, "target_lane_index") else lanes_then)
         if lanes_then is not None and lanes_now[1] != lanes_then[1]:
             cause = "lane_change"
+            outside = broke_declared_rule(env, shield, cert, next(i for i, x in enumerate(originals) if x is orig))
         elif Geometry.route_of(ego.target_lane_index) != start[id(base.vehicle)][1] and cert["executed"] not in (0, 2):
             cause = "ego_lateral"
         else:
             cause = "longitudinal"
-    return {"cause": cause, "sim_gap": float(gap), "sim_step": k, "claimed": cert["margin"],
-            "object": type(o).__name__}
+    row = {"cause": cause, "sim_gap": float(gap), "sim_step": k, "claimed": cert["margin"],
+           "object": type(o).__name__}
+    if cause == "lane_change":
+        row["outside_claim"] = outside
+    return row
+
+
+def broke_declared_rule(env, shield: Shield, cert: dict, index: int) -> bool:
+    """Whether road vehicle `index`, at the simulation step its target lane changed in the re-check, broke a
+    rule that the shield's bounds declare (physics.refuses_change; with safe entries, refuses_unsafe_entry)
+    against the ego, on the lane it changed to."""
+    bounds = shield.predictor.bounds
+    if bounds is None or not bounds.keeps_clear:
+        return False
+    base = env.unwrapped
+
+    def state(v, ego):  # positions and speeds at a step's start, where MOBIL decides (copied: they change in place)
+        return np.array(v.position, dtype=float), float(v.speed), np.array(ego.position, dtype=float), float(ego.speed)
+
+    before = state(base.road.vehicles[index], base.vehicle)
+    start = base.road.vehicles[index].target_lane_index
+    for _, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
+        v = road.vehicles[index]
+        if tuple(v.target_lane_index) == tuple(start):
+            before = state(v, ego)
+            continue
+        if Geometry.route_of(v.target_lane_index) != Geometry.route_of(ego.lane_index):
+            return False  # a change away from the ego's lane: no rule about the ego applies
+        x_v, v_v, x_e, v_e = before
+        lane = road.network.get_lane(v.target_lane_index)
+        along = lane.local_coordinates(x_e)[0] - lane.local_coordinates(x_v)[0]  # as lane_distance_to
+        broke = refuses_change(NUMERIC, along, v.LENGTH, ego.LENGTH)
+        if bounds.safe_entries:
+            broke = broke or refuses_unsafe_entry(NUMERIC, along, v.LENGTH, ego.LENGTH, max(v_v, 0.0), max(v_e, 0.0))
+        return bool(broke)
+    return False
 
 
 def main(argv=None) -> int:
@@ -78,15 +119,16 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--policy", default="random", help="safe-sacd | idle | random | faster | PATH")
     p.add_argument("--modes", default="easy,medium,hard")
-    p.add_argument("--drivers", default="nominal", choices=("nominal", "family"),
+    p.add_argument("--drivers", default="nominal", choices=DRIVER_KINDS,
                    help="the HDVs' parameters: highway-env's defaults, or drawn from the declared family")
+    p.add_argument("--bounds", default=DEFAULT_BOUNDS, choices=BOUND_KINDS, help="whom the shield certifies for")
     p.add_argument("--out", type=Path)
     args = p.parse_args(argv)
     policy = load_policy(args.policy)
     rows, counts = [], Counter()
     decisions = 0
     for mode in args.modes.split(","):
-        shield = Shield("optimisation", 7)
+        shield = Shield("optimisation", 7, drivers=args.bounds)
         found, episode_seed = [], [None]
 
         def on_decision(env, decision, found=found, shield=shield, episode_seed=episode_seed):
@@ -109,11 +151,12 @@ def main(argv=None) -> int:
             counts[r["cause"]] += 1
         rows += found
         print(f"{mode}: {len(found)} refuted; causes so far {dict(counts)}", flush=True)
-    result = {"episodes_per_mode": args.episodes, "policy": args.policy, "drivers": args.drivers, "decisions": decisions,
+    result = {"episodes_per_mode": args.episodes, "policy": args.policy, "drivers": args.drivers, "bounds": args.bounds,
+              "outside_claim": sum(bool(r.get("outside_claim")) for r in rows), "decisions": decisions,
               "refuted": len(rows), "causes": dict(counts), "rows": rows, "provenance": provenance()}
     if args.out:
         atomic_write_json(args.out, result)
-    print(json.dumps({k: result[k] for k in ("decisions", "refuted", "causes")}))
+    print(json.dumps({k: result[k] for k in ("decisions", "refuted", "causes", "outside_claim")}))
     return 0
 
 
