@@ -177,8 +177,7 @@ class Shield:
                                    lateral_margin=self.settings.lateral_margin,
                                    bounds=DRIVER_BOUNDS[self.settings.drivers])
         self._qps: dict[int, CompactMarginQP] | None = None
-        bounds = DRIVER_BOUNDS[self.settings.drivers]
-        self._safe_entries = bounds is not None and bounds.safe_entries
+        self._safe_entries = self.predictor.bounds is not None and self.predictor.bounds.safe_entries
         self.steps = 0
         self._plan: Plan | None = None  # the last certified plan (optimisation shield)
         self._rollouts: dict[int, Prediction] = {}  # this decision's roll-out of each candidate's result
