@@ -96,9 +96,10 @@ def main(argv=None) -> int:
         return 2
     lines = ["# The certificate as a guarantee: T_n = 7",
              "",
-             "The shield's bounds say whom its certificates hold for: `family-clear` (the default), every "
-             "driver in SPEC §6.3's box whose MOBIL keeps clear of the ego; `family-safe`, those of them that "
-             "also enter a lane only where braking can stop every car in time; `family`, the whole box; or "
+             "The shield's bounds say whom its certificates hold for: `family-safe` (the default since the "
+             "safe-entry rule, after 5f1bd92), every driver in SPEC §6.3's box whose MOBIL keeps clear of the ego and "
+             "enters a lane only where braking can stop every car in time; `family-clear` (the default "
+             "before), those that keep clear; `family`, the whole box; or "
              "`nominal`, highway-env's default driver (the shield before issue 17). No claim covers a "
              "driver whose own IDM rear-ends a standing car (`scripts/standing_car.py`): the collisions "
              "with such a driver behind the standing ego are counted apart, as by late brakers, where a "

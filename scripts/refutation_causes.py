@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 
 import shieldopt
+from shieldopt.claim import rule_breakers
 from shieldopt.io import atomic_write_json
 from shieldopt.model import Geometry
-from shieldopt.physics import NUMERIC, refuses_change, refuses_unsafe_entry
 from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS
 from shieldopt.provenance import provenance
 from shieldopt.recheck import overlap_gap, recheck, simulate_plan
@@ -70,7 +70,8 @@ def classify(env, shield: Shield, cert: dict) -> dict:
                      if hasattr(o, "target_lane_index") else lanes_then)
         if lanes_then is not None and lanes_now[1] != lanes_then[1]:
             cause = "lane_change"
-            outside = broke_declared_rule(env, shield, cert, next(i for i, x in enumerate(originals) if x is orig))
+            outside = (next(i for i, x in enumerate(originals) if x is orig)
+                       in rule_breakers(env, cert, shield.predictor.bounds))
         elif Geometry.route_of(ego.target_lane_index) != start[id(base.vehicle)][1] and cert["executed"] not in (0, 2):
             cause = "ego_lateral"
         else:
@@ -80,37 +81,6 @@ def classify(env, shield: Shield, cert: dict) -> dict:
     if cause == "lane_change":
         row["outside_claim"] = outside
     return row
-
-
-def broke_declared_rule(env, shield: Shield, cert: dict, index: int) -> bool:
-    """Whether road vehicle `index`, at the simulation step its target lane changed in the re-check, broke a
-    rule that the shield's bounds declare (physics.refuses_change; with safe entries, refuses_unsafe_entry)
-    against the ego, on the lane it changed to."""
-    bounds = shield.predictor.bounds
-    if bounds is None or not bounds.keeps_clear:
-        return False
-    base = env.unwrapped
-
-    def state(v, ego):  # positions and speeds at a step's start, where MOBIL decides (copied: they change in place)
-        return np.array(v.position, dtype=float), float(v.speed), np.array(ego.position, dtype=float), float(ego.speed)
-
-    before = state(base.road.vehicles[index], base.vehicle)
-    start = base.road.vehicles[index].target_lane_index
-    for _, road, ego in simulate_plan(env, cert["executed"], cert["correction"], cert["horizon"], cert.get("braking")):
-        v = road.vehicles[index]
-        if tuple(v.target_lane_index) == tuple(start):
-            before = state(v, ego)
-            continue
-        if Geometry.route_of(v.target_lane_index) != Geometry.route_of(ego.lane_index):
-            return False  # a change away from the ego's lane: no rule about the ego applies
-        x_v, v_v, x_e, v_e = before
-        lane = road.network.get_lane(v.target_lane_index)
-        along = lane.local_coordinates(x_e)[0] - lane.local_coordinates(x_v)[0]  # as lane_distance_to
-        broke = refuses_change(NUMERIC, along, v.LENGTH, ego.LENGTH)
-        if bounds.safe_entries:
-            broke = broke or refuses_unsafe_entry(NUMERIC, along, v.LENGTH, ego.LENGTH, max(v_v, 0.0), max(v_e, 0.0))
-        return bool(broke)
-    return False
 
 
 def main(argv=None) -> int:

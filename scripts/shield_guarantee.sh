@@ -4,8 +4,8 @@
 # Writes results/shield/guarantee/SHIELD-BOUNDS/DRIVERS_POLICY/summary.json (no shield: none/...); the
 # table: scripts/guarantee_table.py. Narrow the run with EPISODES (default 100), SEED (default 13, verify's
 # stream), SHIELDS (default optimisation; also heuristic, none), BOUNDS (whom the shield's certificates
-# hold for, default family-clear; also family, the whole box, and nominal, highway-env's driver), DRIVERS
-# (default nominal family-clear family), POLICIES
+# hold for, default family-safe; also family-clear, family, the whole box, and nominal, highway-env's
+# driver), DRIVERS (default nominal family-safe family-clear family), POLICIES
 # and MODE (default hard; another mode's runs go to DRIVERS_POLICY_MODE/, another seed's to ..._seedS/).
 # KEEP_CERTIFICATES=1 keeps each run's certificates.jsonl (git-ignored), to trace a collision or a refutation.
 # RECHECK=0 skips the re-check (the shield's own outcomes only: collisions, dead ends, speed; no refutations).
@@ -14,10 +14,10 @@ cd "$(dirname "$0")/.."
 recheck=()
 [ "${RECHECK:-1}" = 0 ] && recheck=(--no-recheck)
 for shield in ${SHIELDS:-optimisation}; do
-  for bounds in ${BOUNDS:-family-clear}; do
+  for bounds in ${BOUNDS:-family-safe}; do
     label="${shield}-${bounds}"
     [ "$shield" = none ] && label=none
-    for drivers in ${DRIVERS:-nominal family-clear family}; do
+    for drivers in ${DRIVERS:-nominal family-safe family-clear family}; do
       for policy in ${POLICIES:-idle rule random faster safe-sacd}; do
         mode="${MODE:-hard}"
         out="results/shield/guarantee/${label}/${drivers}_${policy}"

@@ -1,10 +1,10 @@
 """Margin certificates (SPEC §3): what each shield decision claims, as JSON-ready data.
 
 A certified decision claims: for every human driver the shield's `drivers`
-setting declares (`drivers`: "family-clear", the default, every IDM/MOBIL
+setting declares (`drivers`: "family-safe", the default, every IDM/MOBIL
 parameter vector in the box of SPEC §6.3, `Shield.describe()["driver_bounds"]`,
-whose MOBIL keeps clear; "family-safe", those of them that also enter a lane only where
-braking can stop every car in time (physics.refuses_unsafe_entry); "family", the whole box; "nominal", highway-env's
+whose MOBIL keeps clear and enters a lane only where braking can stop every car in time
+(physics.refuses_unsafe_entry); "family-clear", those that keep clear; "family", the whole box; "nominal", highway-env's
 default driver; in the box, only the drivers whose own IDM stops at least
 LATE_BRAKER_GAP short of a standing car, shieldopt.collisions and
 docs/shield.md), executing the chosen action (then IDLE, every target held)

@@ -23,8 +23,10 @@ DRIVER_KINDS = ("nominal", "family", "family-clear", "family-safe")
 # nominal one.
 BOUND_KINDS = ("family", "family-clear", "family-safe", "nominal")
 # The default: the whole box admits drivers that change lanes onto the ego side by side, which no plan
-# escapes (results/shield/family_cut_ins.md); the claim is for those of them that keep clear.
-DEFAULT_BOUNDS = "family-clear"
+# escapes (results/shield/family_cut_ins.md), and drivers that cut in where no braking can save either
+# car, which leave certified plans in dead ends (results/shield/dead_ends/); the claim is for those of
+# them that keep clear and enter safely.
+DEFAULT_BOUNDS = "family-safe"
 
 # Road segments along x: before, converging, merge, after [m]. 480 m in all.
 SEGMENT_LENGTHS = (150.0, 80.0, 80.0, 170.0)

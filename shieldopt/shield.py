@@ -81,8 +81,9 @@ class ShieldSettings:
     osqp_max_iter: int = 400
     osqp_eps: float = 1e-3  # OSQP's absolute and relative tolerances
     # The human drivers a certificate holds for (SPEC §6.3): "family", every driver whose IDM/MOBIL
-    # parameters lie in traffic.DRIVER_FAMILY's box, no HDV's own parameters read; "family-clear"
-    # (the default), those of them that also keep clear (physics.refuses_change); or "nominal",
+    # parameters lie in traffic.DRIVER_FAMILY's box, no HDV's own parameters read; "family-clear",
+    # those of them that also keep clear (physics.refuses_change); "family-safe" (the default), those
+    # that also enter a lane only where braking can stop every car in time; or "nominal",
     # highway-env's default driver, each HDV's own parameters read.
     drivers: str = scenario.DEFAULT_BOUNDS
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from shieldopt import make_env, seeds
+from shieldopt.claim import outside_claim
 from shieldopt.collisions import classify_collision, lane_changer, rear_ended_by_a_late_braker
 from shieldopt.drivers import POLICIES, Policy
 from shieldopt.io import atomic_write_json, publish
@@ -106,6 +107,7 @@ class _Recorder:
         self.cfg, self.sink = cfg, sink
         self.mode = self.episode = self.seed = None
         self.lateral_margin = 0.0
+        self.bounds = None  # the shield's driver bounds: whom its certificates hold for
         self.decisions: list[dict] = []
 
     def on_decision(self, env, decision) -> None:
@@ -114,6 +116,9 @@ class _Recorder:
             r = recheck(env, cert, self.lateral_margin, self.cfg.tolerance)
             cert["recheck"] = {"min_gap": r.min_gap if np.isfinite(r.min_gap) else None, "step": r.step,
                                "violated": r.violated}
+            if r.violated:  # by a driver the claim covers, or one that broke a rule it declares (counted apart)
+                cert["recheck"]["outside_claim"] = outside_claim(env, cert, self.bounds, self.lateral_margin,
+                                                                 self.cfg.tolerance)
         row = {"mode": self.mode, "episode": self.episode, "seed": self.seed, **cert}
         self.sink.write(json.dumps(row) + "\n")
         self.decisions.append(row)
@@ -147,6 +152,7 @@ def run(cfg: VerifyConfig, progress: bool = True) -> dict:
         "lateral_tolerance": LATERAL_TOLERANCE, "rechecked": cfg.recheck,
         "modes": modes,
         "violations": int(sum(m["violations"] for m in modes.values())),
+        "refuted_outside_claim": int(sum(m["refuted_outside_claim"] for m in modes.values())),
         "dead_ends": int(sum(m["dead_ends"] for m in modes.values())),
         "provenance": provenance(),
     }
@@ -158,7 +164,7 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
     env = make_env(mode, drivers=cfg.drivers)
     if cfg.shield != "none":
         shield = Shield(cfg.shield, cfg.horizon, drivers=cfg.bounds)
-        rec.lateral_margin = shield.settings.lateral_margin
+        rec.lateral_margin, rec.bounds = shield.settings.lateral_margin, shield.predictor.bounds
         env = ShieldWrapper(env, shield, on_decision=rec.on_decision)
     reset_seeds = episode_seeds(cfg.seed, mode, cfg.episodes)
     rec.mode, rec.decisions = mode, []
@@ -215,11 +221,16 @@ def _run_mode(cfg: VerifyConfig, mode: str, policy, rec: _Recorder, bar) -> dict
         "hdv_collisions": hdv,
         "decisions": len(d), "interventions": sum(r["intervened"] for r in d),
         "certified": len(certified), **outcome_counts(d),
-        "violations": sum(1 for r in d if r.get("recheck", {}).get("violated")),
+        "violations": sum(1 for r in d if _refuted(r) and not r["recheck"].get("outside_claim")),
+        "refuted_outside_claim": sum(1 for r in d if _refuted(r) and r["recheck"].get("outside_claim")),
         "min_margin": min(margins) if margins else None,
         "solve_ms_p50": float(np.percentile(solve, 50)) if solve else None,
         "solve_ms_p99": float(np.percentile(solve, 99)) if solve else None,
     }
+
+
+def _refuted(decision: dict) -> bool:
+    return bool(decision.get("recheck", {}).get("violated"))
 
 
 def outcome_counts(decisions: list[dict]) -> dict:
@@ -251,4 +262,6 @@ def format_table(summary: dict) -> str:
     widths = [max(len(c), *(len(r[i]) for r in rows)) for i, c in enumerate(cols)]
     line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))  # noqa: E731
     return "\n".join([head, line(cols), line(["-" * w for w in widths]), *map(line, rows),
-                      f"certificate violations: {summary['violations']}, dead ends: {summary['dead_ends']}"])
+                      f"certificate violations: {summary['violations']}, dead ends: {summary['dead_ends']}"
+                      + (f", refuted by drivers outside the claim: {summary['refuted_outside_claim']}"
+                         if summary.get("refuted_outside_claim") else "")])
