@@ -21,8 +21,7 @@ import numpy as np
 import shieldopt
 from shieldopt.recheck import clearances, recheck, simulate_plan
 from shieldopt.shield import Shield
-from shieldopt.verify import load_policy
-from shieldopt.wrapper import ShieldWrapper
+from shieldopt.verify import load_policy, replay_decision
 
 
 def trace(env, shield: Shield, cert: dict) -> None:
@@ -75,23 +74,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     policy = load_policy(args.policy)
     shield = Shield("optimisation", args.horizon)
-    found = []
-
-    def on_decision(env, decision):
-        cert = decision.certificate.to_dict()
-        if cert["step"] == args.step:
-            trace(env, shield, cert)
-            found.append(True)
-
-    env = ShieldWrapper(shieldopt.make_env(args.mode), shield, on_decision=on_decision)
-    rng = np.random.default_rng(args.seed)
-    obs, _ = env.reset(seed=args.seed)
-    done = False
-    while not done and not found:
-        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
-        done = terminated or truncated
-    if not found:
-        print(f"error: the episode ended before decision {args.step}", file=sys.stderr)
+    try:
+        replay_decision(args.mode, args.seed, args.step, shield, policy, lambda env, cert: trace(env, shield, cert))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -100,6 +100,32 @@ def episode_seeds(seed: int, mode: str, episodes: int) -> list[int]:
     return seeds.episode_seeds("verify", mode, seed, episodes)
 
 
+def replay_decision(mode: str, seed: int, step: int, shield: Shield, policy: Policy, check,
+                    drivers: str = "nominal"):
+    """Replay episode `seed` of `mode` as verify plays it (the policy's random stream seeded by the reset
+    seed) and return check(env, certificate) at decision `step` (a certificate's `step`), with env in its
+    state before that step: the way to look again at one decision of a certificates.jsonl.
+    ValueError if the episode ends first."""
+    found = []
+
+    def on_decision(env, decision):
+        cert = decision.certificate.to_dict()
+        if cert["step"] == step and not found:
+            found.append(check(env, cert))
+
+    env = ShieldWrapper(make_env(mode, drivers=drivers), shield, on_decision=on_decision)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    done = False
+    while not done and not found:
+        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
+        done = terminated or truncated
+    env.close()
+    if not found:
+        raise ValueError(f"{mode} episode {seed} ended before decision {step}")
+    return found[0]
+
+
 class _Recorder:
     """Collects per-decision certificates (re-checked) and per-episode outcomes."""
 

@@ -1,38 +1,16 @@
 """shieldopt.claim: a refutation by a driver who broke a rule the bounds declare lies outside the claim;
 any other stays a violation, and `shieldopt verify` counts the two apart."""
 
-import numpy as np
-
-import shieldopt
 from shieldopt.claim import outside_claim, rule_breakers
 from shieldopt.recheck import DEFAULT_TOLERANCE, recheck
 from shieldopt.shield import DRIVER_BOUNDS, Shield
-from shieldopt.verify import VerifyConfig, load_policy, run
-from shieldopt.wrapper import ShieldWrapper
+from shieldopt.verify import VerifyConfig, load_policy, replay_decision, run
 
 # The README's verify with family-safe bounds (docs/shield.md, "Safe entries"): easy 5741515530665531126,
 # the first episode of verify seed 0, Safe SACD; step 41 claims 7.67 m and the re-check finds 4.09 m. A
 # nominal driver slowing towards the merge lane's end changed onto the ego's lane with the ego 0.25 m
 # ahead, bumper to bumper: closer than the keeps-clear rule allows.
 SEED, STEP = 5741515530665531126, 41
-
-
-def _replay_to(step: int, shield: Shield, check) -> None:
-    policy = load_policy("safe-sacd")
-    done = []
-
-    def on_decision(env, decision):
-        cert = decision.certificate.to_dict()
-        if cert["step"] == step:
-            check(env, cert)
-            done.append(True)
-
-    env = ShieldWrapper(shieldopt.make_env("easy"), shield, on_decision=on_decision)
-    rng = np.random.default_rng(SEED)
-    obs, _ = env.reset(seed=SEED)
-    while not done:
-        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
-        assert not (terminated or truncated)
 
 
 def test_a_driver_changing_in_within_the_keeps_clear_gap_puts_the_refutation_outside_the_claim():
@@ -52,7 +30,7 @@ def test_a_driver_changing_in_within_the_keeps_clear_gap_puts_the_refutation_out
         assert recheck(env, inflated, lateral).violated
         assert not outside_claim(env, inflated, DRIVER_BOUNDS["family-safe"], lateral, DEFAULT_TOLERANCE)
 
-    _replay_to(STEP, shield, check)
+    replay_decision("easy", SEED, STEP, shield, load_policy("safe-sacd"), check)
 
 
 def test_verify_counts_a_refutation_outside_the_claim_apart_and_exits_clean(tmp_path):

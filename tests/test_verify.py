@@ -180,23 +180,10 @@ def test_the_console_command_gives_one_line_errors(tmp_path):
 def test_a_traced_refutation_holds_now(seed, step):
     # Two certificates of a random-policy re-check that were once refuted (scripts/trace_decision.py
     # traces one): the replayed decision must be certified and its re-check must hold.
-    from shieldopt.wrapper import ShieldWrapper
-    policy = verify_mod.load_policy("random")
     shield = Shield("optimisation", 7, drivers="nominal")
-    checked = []
-
-    def on_decision(env, decision):
-        cert = decision.certificate.to_dict()
-        if cert["step"] == step:
-            checked.append((cert, recheck(env, cert, shield.settings.lateral_margin)))
-
-    env = ShieldWrapper(shieldopt.make_env("hard"), shield, on_decision=on_decision)
-    rng = np.random.default_rng(seed)
-    obs, _ = env.reset(seed=seed)
-    while not checked:
-        obs, _, terminated, truncated, _ = env.step(policy(env, rng, obs))
-        assert not (terminated or truncated)
-    cert, result = checked[0]
+    cert, result = verify_mod.replay_decision(
+        "hard", seed, step, shield, verify_mod.load_policy("random"),
+        lambda env, cert: (cert, recheck(env, cert, shield.settings.lateral_margin)))
     assert cert["certified"] and not result.violated
 
 
