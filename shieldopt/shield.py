@@ -350,6 +350,17 @@ class Shield:
         stop_e = v_e ** 2 / (2 * -s.a_min)
         near_y = VEHICLE_WIDTH + s.lateral_margin
         heading = pred.heading_to_ego_route.tolist() if pred.heading_to_ego_route is not None else None
+        # Objects near the lane the ego ends on: its target lane, which the continuation steers it onto.
+        # An ego that ends standing never moves again (nor turns: its heading changes only as it moves),
+        # so it ends on the lane where it stands, however it was turned, and a car passing on its target
+        # lane cannot reach it (hard 1443022666294150772, Safe SACD: standing at the merge lane's end,
+        # LANE_LEFT pending, 22 dead ends on the cars passing on the lane beside).
+        near_dy = pred.dy_target.tolist()
+        if not v_e > 0:
+            y_e, psi_e = float(pred.traj[0, 1, -1]), float(pred.traj[0, 2, -1])
+            shift = pred.ego_lane_y - y_e  # dy_target is measured from the target lane's centre
+            widened = half_extents(psi_e)[1] - VEHICLE_WIDTH / 2  # its turned box reaches this much further
+            near_dy = [max(abs(dy + shift) - widened, 0.0) for dy in near_dy]
         if heading is not None and pred.waiting is not None and self._safe_entries:
             # A change that the rule still holds back starts only where braking can stop both cars in
             # time (physics.refuses_unsafe_entry): the stop is then safe when it comes, as for a car
@@ -357,7 +368,7 @@ class Shield:
             heading = [h and not w for h, w in zip(heading, pred.waiting.tolist())]
         # Per object in plain floats: with N + 1 objects, each numpy call costs more than its arithmetic.
         slack, constrained = [], []
-        for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(pred.dy_target.tolist(), overlap[:, -1].tolist(),
+        for j, (dy_t, at_end, at_start, gap_t) in enumerate(zip(near_dy, overlap[:, -1].tolist(),
                                                                  overlap[:, 0].tolist(), pred.gaps[:, -1].tolist())):
             v_j, dx = terminal_speed(terminal, j), terminal_offset(terminal, j)
             near = at_end or abs(dy_t) < near_y or (heading is not None and heading[j])

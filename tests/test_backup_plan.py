@@ -1,6 +1,7 @@
 """The remembered plan (SPEC §6.2): its continuation, the backup, dead ends and their causes."""
 
 import copy
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -239,13 +240,29 @@ SIDE_SWIPED_IN_TRAINING = (6263587088982152794,
                            "333333333333313113344433141114431443344431111113000000000030000134434303440")
 
 
+def test_a_dead_end_plan_speeds_up_only_where_holding_its_speed_collides_sooner():
+    from shieldopt.shield import _speeding_up_is_better
+
+    def judged(first_violation, margin):
+        return SimpleNamespace(first_violation=first_violation, margin=margin)
+
+    assert _speeding_up_is_better(judged(None, -0.5), judged(12, -1.0))  # no violation beats one
+    assert _speeding_up_is_better(judged(20, -1.0), judged(12, -1.0))  # a later one beats a sooner one
+    assert not _speeding_up_is_better(judged(12, 3.0), judged(20, -5.0))
+    assert _speeding_up_is_better(judged(None, 2.0), judged(None, 1.0))  # neither: the larger gap
+    assert not _speeding_up_is_better(judged(None, 1.0), judged(None, 1.0))  # a tie holds the speed
+
+
 @pytest.mark.slow
-def test_a_dead_end_plan_speeds_up_where_holding_its_speed_collides_sooner():
+def test_the_side_swiped_training_episode_is_certified_throughout():
+    # In its dead ends the ego stood at the merge lane's end with LANE_LEFT pending (it was side-swiped
+    # before the dead-end plan could speed up); a standing ego ends on the lane where it stands, so the
+    # cars passing on its target lane no longer fail the terminal condition.
     from agents.crashes import replay
     from agents.workers import EnvSpec
 
     seed, actions = SIDE_SWIPED_IN_TRAINING
-    result = replay(EnvSpec("hard", "optimisation", 7), seed, [int(a) for a in actions], last=0)
-    assert not result["crashed"]
-    kept = [d for d in result["decisions"] if d["outcome"] == "dead_end"]
-    assert kept and min(d["recheck_min_gap"] for d in result["decisions"][-8:]) > 0.0
+    for bounds in ("family-clear", "family-safe"):
+        result = replay(EnvSpec("hard", "optimisation", 7, bounds=bounds), seed, [int(a) for a in actions], last=0)
+        assert not result["crashed"]
+        assert not [d for d in result["decisions"] if d["outcome"] == "dead_end"]

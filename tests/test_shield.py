@@ -361,6 +361,28 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
     assert assessment.terminal_ok == terminal_ok
 
 
+@pytest.mark.parametrize("speed, constrained", [(0.0, False), (2.0, True)])
+def test_a_standing_ego_ends_on_the_lane_where_it_stands_not_on_its_target_lane(empty_env, speed, constrained):
+    # The ego on the lower lane with LANE_LEFT pending and a car passing fast on the upper lane:
+    # standing, the ego never moves again, so the car cannot reach it; moving, its continuation
+    # steers it onto the upper lane, where the car must have room to stop behind it
+    # (hard 1443022666294150772: standing at the merge lane's end, 22 dead ends on such cars).
+    env = empty_env
+    ego = move_ego(env, ("b", "c", 1), 150.0, speed)
+    ego.target_speed = speed
+    ego.target_lane_index = ("b", "c", 0)
+    passing = place(env, ("b", "c", 0), 120.0, 25.0, target_speed=25.0, enable_lane_change=False)
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    (pred,) = shield.predictor.predict(snap, [IDLE])
+    assessment = shield.assess(pred)
+    j = snap.neighbours.index(passing)
+    assert ego_final_speed(pred.terminal) == pytest.approx(speed, abs=0.5)
+    assert assessment.constrained[j] == constrained
+    assert assessment.certifies(shield.settings.d_min) == (not constrained)
+
+
 @pytest.mark.parametrize("follower_behind, speed, terminal_ok", [(30.0, 28.0, False), (90.0, 24.0, True)])
 def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_env, follower_behind, speed,
                                                                          terminal_ok):
