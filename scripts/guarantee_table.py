@@ -39,7 +39,8 @@ def _refuted(summary: dict, m: dict) -> str:
     """Refuted of certified, or that a RECHECK=0 run did not re-check."""
     if not summary.get("rechecked", True):
         return f"not re-checked / {m['certified']}"
-    return f"{m['violations']} / {m['certified']}"
+    outside = m.get("refuted_outside_claim")  # by a driver who broke a rule the bounds declare (shieldopt.claim)
+    return f"{m['violations']} / {m['certified']}" + (f" (and {outside} outside the claim)" if outside else "")
 
 
 def _step_limits(m: dict) -> str:
@@ -68,10 +69,16 @@ def totals(summaries: list[dict]) -> list[str]:
                                         _collisions_total(ms),
                                         str(sum(m["episodes"] for m in ms if m["rechecked"])),
                                         f"{sum(m['violations'] for m in ms if m['rechecked'])} / "
-                                        f"{sum(m['certified'] for m in ms if m['rechecked'])}",
+                                        f"{sum(m['certified'] for m in ms if m['rechecked'])}"
+                                        + _outside_total(ms),
                                         str(sum(m.get("dead_ends", 0) for m in ms)),
                                         str(sum(m.get("step_limit_episodes", 0) for m in ms))]) + " |")
     return lines
+
+
+def _outside_total(ms: list[dict]) -> str:
+    outside = sum(m.get("refuted_outside_claim", 0) for m in ms if m["rechecked"])
+    return f" (and {outside} outside the claim)" if outside else ""
 
 
 def _collisions_total(ms: list[dict]) -> str:
