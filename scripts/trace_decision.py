@@ -1,6 +1,7 @@
 """Trace one optimisation-shield decision of a `shieldopt verify` episode: model against simulator.
 
     python scripts/trace_decision.py --mode medium --seed 1200014 --step 53 [--policy random] [--horizon 7]
+                                     [--drivers nominal|family|family-clear|family-safe] [--bounds family-safe|...]
 
 Replays the episode (reset seed `--seed`, the policy's random stream seeded the
 same way, as `shieldopt verify` runs it) up to decision `--step`, prints the
@@ -20,6 +21,7 @@ import numpy as np
 
 import shieldopt
 from shieldopt.recheck import clearances, recheck, simulate_plan
+from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS, DRIVER_KINDS
 from shieldopt.shield import Shield
 from shieldopt.verify import load_policy, replay_decision
 
@@ -71,11 +73,14 @@ def main(argv=None) -> int:
     p.add_argument("--step", type=int, required=True, help="the decision's step (certificates.jsonl 'step')")
     p.add_argument("--policy", default="random")
     p.add_argument("--horizon", type=int, default=7)
+    p.add_argument("--drivers", default="nominal", choices=DRIVER_KINDS, help="the HDVs, as verify's --drivers")
+    p.add_argument("--bounds", default=DEFAULT_BOUNDS, choices=BOUND_KINDS, help="whom the shield certifies for")
     args = p.parse_args(argv)
     policy = load_policy(args.policy)
-    shield = Shield("optimisation", args.horizon)
+    shield = Shield("optimisation", args.horizon, drivers=args.bounds)
     try:
-        replay_decision(args.mode, args.seed, args.step, shield, policy, lambda env, cert: trace(env, shield, cert))
+        replay_decision(args.mode, args.seed, args.step, shield, policy, lambda env, cert: trace(env, shield, cert),
+                        drivers=args.drivers)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
