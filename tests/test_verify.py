@@ -213,3 +213,18 @@ def test_verify_drives_among_the_family_when_asked(tmp_path, capsys, monkeypatch
     assert code in (0, 1) and summary["drivers"] == "family"
     hdvs = made[0].unwrapped.road.vehicles[1:]
     assert hdvs and all("TIME_WANTED" in vars(v) for v in hdvs)  # each HDV drew its own parameters
+
+
+@pytest.mark.xfail(strict=True, reason="issue 17: the safe-entry refusal is judged world by world")
+@pytest.mark.parametrize("step", [20, 23])
+def test_a_family_safe_drivers_refutation_holds(step):
+    # Hard 846418117432031291, always-IDLE, family-safe drivers: a car ahead on the next lane changed onto
+    # the ego's lane mid-horizon, where the lower world's roll-out (the car slower and nearer) still held
+    # the change back by the safe-entry rule and the upper world let it start sooner, further ahead: claimed
+    # 29.4 and 28.2 m, re-checked 26.5 and 23.8 m. Refusing only in the world where a refusal holds for
+    # every driver between the worlds makes these hold, at several times the dead ends (issue 17's note).
+    shield = Shield("optimisation", 7)
+    cert, result = verify_mod.replay_decision(
+        "hard", 846418117432031291, step, shield, verify_mod.load_policy("idle"),
+        lambda env, cert: (cert, recheck(env, cert, shield.settings.lateral_margin)), drivers="family-safe")
+    assert cert["certified"] and not result.violated
