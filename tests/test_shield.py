@@ -342,6 +342,16 @@ def test_certificates_bound_the_unmodelled_vehicles(envelope, monkeypatch):
         assert sum(verdicts) > 5
 
 
+def _assess_one(env, action: int, vehicle):
+    """The optimisation shield (T_n = 7) on env's state: the shield, its main prediction of `action`,
+    that prediction's assessment, and `vehicle`'s index among the modelled objects."""
+    shield = Shield("optimisation", 7)
+    shield.predictor.bind(env)
+    snap = shield.predictor.snapshot(env)
+    (pred,) = shield.predictor.predict(snap, [action])
+    return shield, pred, shield.assess(pred), snap.neighbours.index(vehicle)
+
+
 @pytest.mark.parametrize("follower_behind, terminal_ok", [(40.0, False), (120.0, True)])
 def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follower_behind, terminal_ok):
     # Slow ego moving into the upper lane in front of a faster car: at the end of the horizon the
@@ -351,12 +361,7 @@ def test_a_lane_change_must_leave_the_new_follower_room_to_stop(empty_env, follo
     ego.target_speed = 5.0
     follower = place(env, ("b", "c", 0), 100.0 - follower_behind, 25.0, target_speed=25.0,
                      enable_lane_change=False)
-    shield = Shield("optimisation", 7)
-    shield.predictor.bind(env)
-    snap = shield.predictor.snapshot(env)
-    (pred,) = shield.predictor.predict(snap, [0])  # LANE_LEFT
-    assessment = shield.assess(pred)
-    j = snap.neighbours.index(follower)
+    shield, pred, assessment, j = _assess_one(env, 0, follower)  # LANE_LEFT
     assert assessment.constrained[j] and assessment.margin > 0  # no predicted contact either way
     assert assessment.terminal_ok == terminal_ok
 
@@ -372,12 +377,7 @@ def test_a_standing_ego_ends_on_the_lane_where_it_stands_not_on_its_target_lane(
     ego.target_speed = speed
     ego.target_lane_index = ("b", "c", 0)
     passing = place(env, ("b", "c", 0), 120.0, 25.0, target_speed=25.0, enable_lane_change=False)
-    shield = Shield("optimisation", 7)
-    shield.predictor.bind(env)
-    snap = shield.predictor.snapshot(env)
-    (pred,) = shield.predictor.predict(snap, [IDLE])
-    assessment = shield.assess(pred)
-    j = snap.neighbours.index(passing)
+    shield, pred, assessment, j = _assess_one(env, IDLE, passing)
     assert ego_final_speed(pred.terminal) == pytest.approx(speed, abs=0.5)
     assert assessment.constrained[j] == constrained
     assert assessment.certifies(shield.settings.d_min) == (not constrained)
@@ -394,12 +394,7 @@ def test_a_follower_already_on_the_egos_lane_needs_its_room_to_stop_too(empty_en
     ego.target_speed = 12.0
     follower = place(env, ("b", "c", 0), 150.0 - follower_behind, speed, target_speed=speed,
                      enable_lane_change=False)
-    shield = Shield("optimisation", 7)
-    shield.predictor.bind(env)
-    snap = shield.predictor.snapshot(env)
-    (pred,) = shield.predictor.predict(snap, [IDLE])
-    assessment = shield.assess(pred)
-    j = snap.neighbours.index(follower)
+    shield, pred, assessment, j = _assess_one(env, IDLE, follower)
     assert assessment.overlap[j, 0] and assessment.constrained[j]
     assert assessment.margin > 0 and assessment.terminal_ok == terminal_ok
     # The slack is the stopping-distance comparison at the end, gap_T - (v_j²/2b_f - v_e²/2b_e), on the
