@@ -8,7 +8,8 @@ same way, as `shieldopt verify` runs it) up to decision `--step`, prints the
 certificate, and then, for every vehicle or object that comes within 40 m of
 the ego, the model's predicted gap and lateral clearance next to the ones
 highway-env's own models give for the certified plan, every simulation step,
-for both branches of the prediction. A refuted certificate shows as a row
+for every roll-out the certificate was judged on: the main one and each cut-in
+version (first, late), with driver bounds in each world (lo, up). A refuted certificate shows as a row
 where the simulated gap falls below the claimed margin.
 """
 
@@ -35,8 +36,13 @@ def trace(env, shield: Shield, cert: dict) -> None:
     print(f"re-check: min gap {r.min_gap:.2f} m at simulation step {r.step}, violated {r.violated}")
     u = np.asarray(cert["correction"], dtype=float)[:, None]
     (pred,) = shield.predictor.predict(snap, [cert["executed"]], u)
-    branches = {"main": pred, "branch": pred.branches[0] if pred.branches else None,
-                "late branch": pred.branches[1] if len(pred.branches) > 1 else None}
+    # Every roll-out the certificate was judged on: the main one and the cut-in versions (first, late),
+    # and with driver bounds each in its lower and its upper world.
+    versions = shield._versions(pred)
+    names = ["main", "first", "late"][:len(versions)]
+    branches = {(f"{name} {world}" if len(worlds) == 2 else name): rollout
+                for name, worlds in zip(names, versions)
+                for world, rollout in zip(("lo", "up"), worlds)}
     slot = {id(v): j for j, v in enumerate(snap.neighbours) if v is not None}
     vehicles = list(base.road.vehicles)
     ego_i = vehicles.index(base.vehicle)
@@ -58,7 +64,8 @@ def trace(env, shield: Shield, cert: dict) -> None:
         mine = [r for r in rows if r[0] == idx]
         o = mine[0][3]
         print(f"\nobject {idx} ({type(o).__name__}, model slot {mine[0][2]}):")
-        print("  step  sim gap  sim dy | main gap  main dy | branch gap branch dy |  late gap  late dy | sim lane -> target")
+        print("  step  sim gap  sim dy | " + " | ".join(f"{name:>17}" for name in branches) + " | sim lane -> target")
+        print("                        | " + " | ".join(f"{'gap':>8} {'dy':>8}" for _ in branches) + " |")
         for _, k, j, o, g, dy, model in mine:
             cells = " | ".join(f"{v[0]:8.2f} {v[1]:8.2f}" if v[0] is not None else f"{'-':>8} {'-':>8}"
                                for v in model.values())
