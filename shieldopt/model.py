@@ -394,15 +394,21 @@ def driver_idm(spec: "ModelSpec", g: Geometry, upper: bool):
     return bounded
 
 
-def _slot_candidate(slot, external_state, neighbours, trig, ramp_y, nb, obstacle, me_trig):
+def _slot_candidate(slot, external_state, neighbours, trig, ramp_y, nb, obstacle, me_trig, upper: bool = False):
     """The leader candidate that a slot selects, as `_leader` takes candidates.
 
     A slot selects at most one object (a one-hot), so the sums pick that one's values:
     its speed along my heading, v·cos(ψ − ψ_me), from the headings' cosines and sines, and
     the ramp's centre y at its x (`ramp_y`, per neighbour; the obstacle's is its fourth entry).
+    With `upper` (the upper world's roll-out), an unmodelled leader still changing onto the lane
+    (`external_origin_until` > 0) is no leader: highway-env counts it only once it is on the lane,
+    which may come later than the model knows, and without it the car is never slower.
     """
     n = len(neighbours)
     w, external = slot[:n + 1], slot[n + 1]
+    if upper:
+        until = slot[n + 1 + SLOT_PARAMS.index("external_origin_until")]
+        external = external * ca.if_else(until > 0, 0.0, 1.0)
     ext_x, ext_v = external_state
     obs_x, obs_y, obs_present, obs_ramp_y = obstacle
     c_me, s_me = me_trig
@@ -517,7 +523,7 @@ def build_step(spec: ModelSpec, g: Geometry, second_changes: bool = True, upper:
         # IDM's `projected` relative speeds, v·cos(ψ − ψ_me), by the angle-difference identity.
         along = [st[3] * (c * c_me + sn * s_me) for st, (c, sn) in zip(states, trig)]
         ego_cand = (ego[0], ego[1], ca.SX(1.0), along[0], ca.SX(0.0), ramp_y[0])
-        slot_cands = [_slot_candidate(slot, ext, states[1:], trig[1:], ramp_y[1:], nb, obstacle, trig[1 + i])
+        slot_cands = [_slot_candidate(slot, ext, states[1:], trig[1:], ramp_y[1:], nb, obstacle, trig[1 + i], upper)
                       for slot, ext in zip(slots[i], externals[i])]
         # The other modelled vehicles and the obstacle are leader candidates too, found where they
         # are at each step: a car that merges into a lane during the horizon becomes a leader there.

@@ -228,3 +228,22 @@ def test_a_family_safe_drivers_refutation_holds(step):
         "hard", 846418117432031291, step, shield, verify_mod.load_policy("idle"),
         lambda env, cert: (cert, recheck(env, cert, shield.settings.lateral_margin)), drivers="family-safe")
     assert cert["certified"] and not result.violated
+
+
+def test_an_unmodelled_car_still_merging_is_no_leader_in_the_upper_world():
+    # Hard 4622274347131956968, Safe SACD, family-safe drivers, step 56: the binding car (model slot 0) follows
+    # 19.6 m behind the ego on the next lane; in front of it a nearly stopped car merges off the merge lane,
+    # which highway-env counts as its leader only from simulation step 15, once it is on the lane. Both worlds
+    # made it a leader from the start and braked the follower at 6 m/s²: claimed 14.6 m, re-checked 11.8 m.
+    shield = Shield("optimisation", 7)
+
+    def check(env, cert):
+        snap = shield.predictor.snapshot(env)
+        (pred,) = shield.predictor.predict(snap, [cert["executed"]], np.asarray(cert["correction"], float)[:, None])
+        (lo, up), *_ = shield._versions(pred)
+        return cert, recheck(env, cert, shield.settings.lateral_margin), lo.gaps[0, -1], up.gaps[0, -1]
+
+    cert, result, gap_lo, gap_up = verify_mod.replay_decision(
+        "hard", 4622274347131956968, 56, shield, verify_mod.load_policy("safe-sacd"), check, drivers="family-safe")
+    assert gap_up < gap_lo - 3.0  # the upper world's follower no longer brakes for the merging car
+    assert cert["certified"] and not result.violated
