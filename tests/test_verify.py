@@ -215,14 +215,16 @@ def test_verify_drives_among_the_family_when_asked(tmp_path, capsys, monkeypatch
     assert hdvs and all("TIME_WANTED" in vars(v) for v in hdvs)  # each HDV drew its own parameters
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17: the safe-entry refusal is judged world by world")
-@pytest.mark.parametrize("step", [20, 23])
+@pytest.mark.parametrize("step", [20, pytest.param(23, marks=pytest.mark.xfail(
+    strict=True, reason="issue 17: the safe-entry refusal is judged world by world"))])
 def test_a_family_safe_drivers_refutation_holds(step):
     # Hard 846418117432031291, always-IDLE, family-safe drivers: a car ahead on the next lane changed onto
     # the ego's lane mid-horizon, where the lower world's roll-out (the car slower and nearer) still held
     # the change back by the safe-entry rule and the upper world let it start sooner, further ahead: claimed
     # 29.4 and 28.2 m, re-checked 26.5 and 23.8 m. Refusing only in the world where a refusal holds for
     # every driver between the worlds makes these hold, at several times the dead ends (issue 17's note).
+    # Step 20 holds since the two-lane crossing (below) is modelled: a merge-lane car's crossing binds its margin
+    # at 22.95 m. The world-by-world refusal itself is unchanged, and step 23 is still refuted.
     shield = Shield("optimisation", 7)
     cert, result = verify_mod.replay_decision(
         "hard", 846418117432031291, step, shield, verify_mod.load_policy("idle"),
@@ -247,3 +249,16 @@ def test_an_unmodelled_car_still_merging_is_no_leader_in_the_upper_world():
         "hard", 4622274347131956968, 56, shield, verify_mod.load_policy("safe-sacd"), check, drivers="family-safe")
     assert gap_up < gap_lo - 3.0  # the upper world's follower no longer brakes for the merging car
     assert cert["certified"] and not result.violated
+
+
+def test_a_merge_lane_car_may_cross_two_lanes_in_one_horizon():
+    # A merge-lane car's MOBIL fires again as soon as it counts as on the middle lane, so it can go on onto
+    # the ego's lane within the horizon (hard 3234874812794419118 and 8640320926743586487 under the patches of
+    # results/shield/experiments/issue17_world_refusal). The first cut-in version makes both changes.
+    shield = Shield("optimisation", 7)
+    cert = verify_mod.replay_decision("hard", 846418117432031291, 20, shield, verify_mod.load_policy("idle"),
+                                      lambda env, cert: cert, drivers="family-safe")
+    onward = [c for v in cert["branches"]["cut_ins"] if v["version"] == "first" for c in v["changes"]
+              if c["rule"] == "cut_in_then_on"]
+    assert onward
+    assert all(c["from_lane"][2] == 1 and c["lane"][2] == 0 for c in onward)  # on from the middle lane
