@@ -1,6 +1,7 @@
 """Experiment grids: methods × shields × T_n × seeds, each run a curriculum easy → medium → hard.
 
     python -m agents.experiments GRID [--jobs 2] [--ray] [--root ROOT] [--list] [--shields none heuristic ...]
+                                      [--runs NAME ...]
 
 A run lives in ROOT/<run>/<mode>/: agents.train's files plus test.json, the
 SPEC §1 test metrics of that stage's final policy. A stage with test.json is
@@ -180,16 +181,24 @@ def _worker(run: Run, budget: Budget, root: str, workers: int = 1) -> tuple[str,
         return run.name, "failed:\n" + traceback.format_exc()
 
 
-def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False, shields: list[str] | None = None) -> int:
-    """Run the grid's chains; with `shields`, only the runs under those shields, in that order of shields."""
+def run_grid(name: str, root: str, jobs: int = 2, use_ray: bool = False, shields: list[str] | None = None,
+             names: list[str] | None = None) -> int:
+    """Run the grid's chains; with `shields`, only the runs under those shields, in that order of shields;
+    with `names`, only the runs of those names, in that order."""
     grid, budget = GRIDS[name]
+    runs = grid if shields is None else [r for shield in shields for r in grid if r.shield == shield]
+    if names is not None:
+        by_name = {r.name: r for r in runs}
+        unknown = [n for n in names if n not in by_name]
+        if unknown:
+            raise GridError(f"no run {', '.join(unknown)} in grid {name}" + (" under those shields" if shields else ""))
+        runs = [by_name[n] for n in names]
     for run in grid:  # before anything starts: a stale or broken stage would otherwise fail hours in
         stage_status(run, budget, root)
     Path(root).mkdir(parents=True, exist_ok=True)
     atomic_write_json(Path(root) / f"grid_{name}.json", {"grid": name, "budget": asdict(budget),
                                                           "runs": [{"name": r.name, **asdict(r)} for r in grid],
                                                           "provenance": provenance()})
-    runs = grid if shields is None else [r for shield in shields for r in grid if r.shield == shield]
     if use_ray:
         import ray
 
@@ -230,6 +239,8 @@ def main(argv=None) -> int:
     p.add_argument("--shields", nargs="+", choices=SHIELDS,
                    help="run only the runs under these shields, in this order (for example the unshielded "
                         "rows first, which no change to the shields or to shielded learning can alter)")
+    p.add_argument("--runs", nargs="+", metavar="NAME",
+                   help="run only these runs (names as --list prints them), in this order")
     args = p.parse_args(argv)
     if args.grid not in GRIDS:
         p.error(f"unknown grid {args.grid!r}; expected one of {list(GRIDS)}")
@@ -249,7 +260,7 @@ def main(argv=None) -> int:
                 import ray  # noqa: F401
             except ImportError:
                 p.error("--ray needs Ray: pip install 'ray[default]'")
-        return run_grid(args.grid, root, args.jobs, args.ray, args.shields)
+        return run_grid(args.grid, root, args.jobs, args.ray, args.shields, args.runs)
     except ValueError as exc:  # GridError, or a stage's unreadable test.json
         print(f"agents.experiments: error: {exc}", file=sys.stderr)
         return 2

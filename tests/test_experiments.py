@@ -88,6 +88,17 @@ def test_a_grid_can_run_only_the_runs_under_some_shields(tmp_path, monkeypatch):
     assert [r["name"] for r in recorded] == [r.name for r in runs]  # the grid itself, not the subset
 
 
+def test_a_grid_can_run_named_runs_in_the_order_given(tmp_path, monkeypatch):
+    from agents import experiments
+
+    ran = []
+    monkeypatch.setattr(experiments, "_worker", lambda run, *a: (ran.append(run.name), (run.name, {}))[1])
+    monkeypatch.setattr(experiments, "ProcessPoolExecutor", _InlineExecutor)
+    order = ["sacd_heur_T7_s1", "sacd_opt_T7_s0"]
+    assert experiments.run_grid("paper", str(tmp_path), jobs=1, names=order) == 0
+    assert ran == order
+
+
 class _InlineExecutor:
     """ProcessPoolExecutor's interface, running each job at once in this process."""
 
@@ -109,7 +120,8 @@ class _InlineExecutor:
 
 
 @pytest.mark.parametrize("args, message", [(["nogrid"], "unknown grid"), (["smoke", "--jobs", "0"], "--jobs"),
-                                           (["smoke", "--shields", "magic"], "--shields")])
+                                           (["smoke", "--shields", "magic"], "--shields"),
+                                           (["smoke", "--runs", "sacd_none_s9"], "no run sacd_none_s9")])
 def test_bad_arguments_exit_2(args, message):
     proc = subprocess.run([sys.executable, "-m", "agents.experiments", *args], capture_output=True, text=True)
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr
