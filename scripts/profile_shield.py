@@ -1,6 +1,6 @@
 """Where a shield decision's time goes: cProfile over the decisions of a random-policy hard-mode run.
 
-    python scripts/profile_shield.py [--drivers family|nominal] [--steps 400] [--top 30]
+    python scripts/profile_shield.py [--drivers family|nominal] [--steps 400] [--top 30] [--sort cumulative|tottime]
 
 Profiles `Shield.certify_action` only (the env step is left out), after one warm-up step that
 builds and compiles the model, and prints the mean decision time under the profiler (which slows
@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     parser.add_argument("--drivers", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS, help="the shield's bounds")
     parser.add_argument("--steps", type=int, default=400)
     parser.add_argument("--top", type=int, default=30)
+    parser.add_argument("--sort", choices=["cumulative", "tottime"], default="cumulative", help="order of the functions")
     args = parser.parse_args(argv)
     if args.steps <= 0 or args.top <= 0:
         parser.error("--steps and --top must be positive")
@@ -56,7 +57,7 @@ def main(argv=None) -> int:
     stats = pstats.Stats(profile)
     print(f"{args.drivers} bounds: {1000 * stats.total_tt / args.steps:.1f} ms per decision under the profiler, "
           f"{args.steps} decisions")
-    stats.sort_stats("cumulative").print_stats(args.top)
+    stats.sort_stats(args.sort).print_stats(args.top)
     return 0
 
 
