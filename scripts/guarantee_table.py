@@ -1,6 +1,11 @@
 """results/shield/guarantee.md from the runs of scripts/shield_guarantee.sh.
 
     python scripts/guarantee_table.py [--dir results/shield/guarantee] [--out results/shield/guarantee.md]
+                                      [--headline REV ...]
+
+With --headline, the table opens with the runs made at those code revisions alone (commits
+whose shieldopt/ is the same), one row per mode, drivers, policy and shield, its seeds'
+episodes added up: the shield as it stands, apart from the history below it.
 """
 
 from __future__ import annotations
@@ -76,6 +81,38 @@ def totals(summaries: list[dict]) -> list[str]:
     return lines
 
 
+def headline(summaries: list[dict], revisions: list[str]) -> list[str]:
+    """The runs at `revisions`, added up per mode, drivers, policy and shield."""
+    groups: dict[tuple, list[tuple[dict, dict]]] = {}
+    for summary in summaries:
+        if summary["provenance"]["git"] not in revisions:
+            continue
+        (mode, m), = summary["modes"].items()
+        key = (mode, summary.get("drivers", "nominal"), summary["policy"], shield_label(summary))
+        groups.setdefault(key, []).append((summary, dict(m, rechecked=summary.get("rechecked", True))))
+    head = ("mode", "drivers", "policy", "shield (bounds)", "episodes (seeds)", "collisions (by late brakers)",
+            "episodes re-checked", "refuted / certified", "dead ends", "merge success", "step-limit episodes",
+            "avg speed [m/s]", "interventions / decisions")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for (mode, drivers, policy, shield), runs in groups.items():
+        ms = [m for _, m in runs]
+        episodes = sum(m["episodes"] for m in ms)
+        steps = sum(m["decisions"] for m in ms)
+        # speeds are per step: weight each run by its steps
+        speed = sum(m["avg_speed"] * m["decisions"] for m in ms) / steps if steps else float("nan")
+        seeds = ", ".join(str(s["seed"]) for s, _ in runs)
+        lines.append("| " + " | ".join([
+            mode, drivers, policy, shield, f"{episodes} ({seeds})", _collisions_total(ms),
+            str(sum(m["episodes"] for m in ms if m["rechecked"])),
+            f"{sum(m['violations'] for m in ms if m['rechecked'])} / {sum(m['certified'] for m in ms if m['rechecked'])}"
+            + _outside_total(ms),
+            str(sum(m.get("dead_ends", 0) for m in ms)),
+            f"{round(sum(m['success_rate'] * m['episodes'] for m in ms))} / {episodes}",
+            str(sum(m.get("step_limit_episodes", 0) for m in ms)), f"{speed:.2f}",
+            f"{sum(m['interventions'] for m in ms)} / {steps}"]) + " |")
+    return lines
+
+
 def _outside_total(ms: list[dict]) -> str:
     outside = sum(m.get("refuted_outside_claim", 0) for m in ms if m["rechecked"])
     return f" (and {outside} outside the claim)" if outside else ""
@@ -92,6 +129,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dir", type=Path, default=Path("results/shield/guarantee"))
     parser.add_argument("--out", type=Path, default=Path("results/shield/guarantee.md"))
+    parser.add_argument("--headline", nargs="+", metavar="REV",
+                        help="code revisions of the shield as it stands: their runs open the table, added up")
     args = parser.parse_args(argv)
     summaries = [json.loads(p.read_text()) for p in args.dir.glob("*/*/summary.json")]
     order = ["hard", "medium", "easy"]
@@ -114,8 +153,12 @@ def main(argv=None) -> int:
              "(with family drivers, the copy keeps each HDV's sampled parameters). Made by "
              "`bash scripts/shield_guarantee.sh && python scripts/guarantee_table.py`; each run's command "
              "is in its summary.json.",
-             "",
-             "## Totals by code revision", ""] + totals(summaries) + ["", "## Each run", "",
+             ""]
+    if args.headline:
+        lines += [f"## The shield as it stands ({', '.join(args.headline)})", "",
+                  "Each row adds up its runs' seeds (verify's stream); the per-run rows are under \"Each run\".", ""]
+        lines += headline(summaries, args.headline) + [""]
+    lines += ["## Totals by code revision", ""] + totals(summaries) + ["", "## Each run", "",
              "| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     lines += ["| " + " | ".join(row(s)) + " |" for s in summaries]
     args.out.write_text("\n".join(lines) + "\n")
