@@ -30,10 +30,12 @@ BRANCH_RULES = {
     "may_stay": "a predicted change still to be decided: in the branch it stays",
     "second_change": "after its predicted change, a further one towards the ego (possible_second_change)",
     "cut_in_then_on": "after a possible cut-in, a further change onto the ego's lane at its next firing",
+    "abort_undone_then_on": "after a change the abort rule undoes, gone on with, a further change onto the ego's lane",
 }
 # The rules whose change is a MOBIL decision still to be taken, which a keeps-clear driver takes only
 # when clear of the ego (physics.refuses_change); the others go on with, or undo, one already taken.
-FRESH_DECISION_RULES = frozenset({"criterion_may_pass", "speed_flips", "second_change", "cut_in_then_on"})
+FRESH_DECISION_RULES = frozenset({"criterion_may_pass", "speed_flips", "second_change", "cut_in_then_on",
+                                  "abort_undone_then_on"})
 
 
 def kept_firings(arrays: RoadArrays, vehicle, dt: float, n_steps: int) -> list[int]:
@@ -373,16 +375,19 @@ def branch_change(v, arrays: RoadArrays, i, ego_i, ego_routes, target_lane, swit
     if (cut_in is None and undecided and switch < n_steps and tuple(target_lane) != tuple(v.lane_index)
             and Geometry.route_of(v.lane_index) in ego_routes):
         cut_in, rule = (v.lane_index, n_steps), "may_stay"  # a decision still to come may go the other way
-    if (cut_in is not None and rule == "criterion_may_pass" and not late and not ego_leaves
+    # A merge-lane car can cross two lanes in one horizon: its MOBIL fires again as soon as it counts
+    # as on the middle lane (hard 3234874812794419118, step 23), after a cut-in or after a change under
+    # way that the main roll-out has the abort rule undo (hard 3379014224970656694, step 77, nominal
+    # drivers). In the model the first change then starts at once (a second change's first leg is under
+    # way from the start). An undone abort's change is at step 0 in both versions, so both make it.
+    onward_from = {"criterion_may_pass": not late, "abort_undone": True}
+    if (cut_in is not None and onward_from.get(rule, False) and not ego_leaves
             and Geometry.route_of(v.lane_index) == RAMP):
-        # A merge-lane car can cross two lanes in one horizon: its MOBIL fires again as soon as it
-        # counts as on the middle lane (hard 3234874812794419118, step 23). In the model the first
-        # change then starts at once (a second change's first leg is under way from the start).
         onward = possible_second_change(v, arrays, i, v.road.network, dt, n_steps, ego_i, ego_routes, cut_in[0],
                                         cut_in[1], ego_braking, ego_leaves=ego_leaves, leaving=leaving)
         ego_route = Geometry.route_of(arrays.objects[ego_i].lane_index)
         if onward is not None and Geometry.route_of(onward[0]) == ego_route:
-            return (*onward, cut_in[0], "cut_in_then_on")
+            return (*onward, cut_in[0], "cut_in_then_on" if rule == "criterion_may_pass" else "abort_undone_then_on")
     if cut_in is not None:
         return (*cut_in, v.lane_index, rule)
     second = possible_second_change(v, arrays, i, v.road.network, dt, n_steps, ego_i, ego_routes,

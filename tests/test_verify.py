@@ -262,3 +262,19 @@ def test_a_merge_lane_car_may_cross_two_lanes_in_one_horizon():
               if c["rule"] == "cut_in_then_on"]
     assert onward
     assert all(c["from_lane"][2] == 1 and c["lane"][2] == 0 for c in onward)  # on from the middle lane
+
+
+def test_a_merge_lane_car_whose_abort_is_undone_may_go_on_onto_the_ego_lane():
+    # Hard 3379014224970656694, step 77, nominal drivers, idle: a merge-lane car 13 m behind the ego is
+    # changing onto the middle lane; the main roll-out has the abort rule undo it and the branch had it go
+    # on only that far. On the road it went on, then onto the ego's lane: claimed 30 m, re-checked 16.8 m.
+    shield = Shield("optimisation", 7)
+
+    def check(env, cert):
+        return cert, recheck(env, cert, shield.settings.lateral_margin)
+
+    cert, result = verify_mod.replay_decision("hard", 3379014224970656694, 77, shield, verify_mod.load_policy("idle"),
+                                              check, drivers="nominal")
+    onward = [c for v in cert["branches"]["cut_ins"] for c in v["changes"] if c["rule"] == "abort_undone_then_on"]
+    assert onward and all(c["from_lane"][2] == 1 and c["lane"][2] == 0 for c in onward)
+    assert cert["certified"] and not result.violated
