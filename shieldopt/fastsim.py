@@ -40,6 +40,37 @@ TWO_PI = 2 * math.pi
 QUARTER_PI = math.pi / 4
 
 
+def _numpy_valued(np_f, math_f, low: float, high: float):
+    """math_f where it returns np_f's values on this machine, else np_f on a float, as a float.
+
+    highway-env calls numpy's functions. numpy sends some to its own SIMD code (SVML on CPUs with
+    AVX-512), whose results differ from the C library's in the last bit for about 0.1-1% of
+    arguments; there math's would change the episodes. 20,000 arguments, in the steering angles'
+    range and in a wide one, find such a difference with near certainty.
+    """
+    rng = np.random.default_rng(0)
+    for values in (rng.uniform(max(low, -1.0), min(high, 1.0), 10_000), rng.uniform(low, high, 10_000)):
+        if any(np_f(v) != math_f(float(v)) for v in values):
+            return lambda x: float(np_f(x))
+    return math_f
+
+
+def _numpy_valued_power():
+    """x ** y where it returns numpy's `power` on this machine (tried at IDM's exponent, 4), else numpy's."""
+    values = np.random.default_rng(0).uniform(0.0, 3.0, 20_000)
+    if any(np.power(v, 4.0) != float(v) ** 4.0 for v in values):
+        return lambda x, y: float(np.power(x, y))
+    return lambda x, y: x ** y
+
+
+sin = _numpy_valued(np.sin, math.sin, -40.0, 40.0)
+cos = _numpy_valued(np.cos, math.cos, -40.0, 40.0)
+tan = _numpy_valued(np.tan, math.tan, -40.0, 40.0)
+atan = _numpy_valued(np.arctan, math.atan, -40.0, 40.0)
+asin = _numpy_valued(np.arcsin, math.asin, -1.0, 1.0)
+power = _numpy_valued_power()
+
+
 def wrap_to_pi(x: float) -> float:
     """highway-env's `utils.wrap_to_pi` in floats (Python's % and numpy's agree on floats)."""
     return ((x + math.pi) % TWO_PI) - math.pi
@@ -96,17 +127,17 @@ class FastStraightLane(StraightLane):
 class FastSineLane(FastStraightLane, SineLane):
     """A `SineLane` whose geometry is computed in floats.
 
-    math's sin, cos and atan return numpy's values on this machine's libraries;
-    tests/test_fastsim.py checks that, and the episodes, on the machine it runs on.
+    Its sin, cos and atan give numpy's values (`_numpy_valued`); tests/test_fastsim.py checks
+    that, and the episodes, on the machine it runs on.
     """
 
     def local_coordinates(self, position) -> tuple[float, float]:
         longitudinal, lateral = FastStraightLane.local_coordinates(self, position)
-        return longitudinal, lateral - self.amplitude * math.sin(self.pulsation * longitudinal + self.phase)
+        return longitudinal, lateral - self.amplitude * sin(self.pulsation * longitudinal + self.phase)
 
     def heading_at(self, longitudinal: float) -> float:
-        return self._heading + math.atan(self.amplitude * self.pulsation
-                                         * math.cos(self.pulsation * longitudinal + self.phase))
+        return self._heading + atan(self.amplitude * self.pulsation
+                                    * cos(self.pulsation * longitudinal + self.phase))
 
 
 class FastRoadNetwork(RoadNetwork):
@@ -162,16 +193,16 @@ class FastControlledVehicle(ControlledVehicle):
 
     def step(self, dt: float) -> None:
         self.clip_actions()
-        beta = math.atan(1 / 2 * math.tan(self.action["steering"]))
+        beta = atan(1 / 2 * tan(self.action["steering"]))
         speed, heading = self.speed, self.heading
         position = self.position  # moved in place, as highway-env does
-        position[0] += speed * math.cos(heading + beta) * dt
-        position[1] += speed * math.sin(heading + beta) * dt
+        position[0] += speed * cos(heading + beta) * dt
+        position[1] += speed * sin(heading + beta) * dt
         if self.impact is not None:
             self.position += self.impact
             self.crashed = True
             self.impact = None
-        self.heading = heading + speed * math.sin(beta) / (self.LENGTH / 2) * dt
+        self.heading = heading + speed * sin(beta) / (self.LENGTH / 2) * dt
         self.speed = speed + self.action["acceleration"] * dt
         self.on_state_update()
 
@@ -191,11 +222,11 @@ class FastControlledVehicle(ControlledVehicle):
         lane_future_heading = target_lane.heading_at(s + self.speed * self.TAU_PURSUIT)
         lateral_speed_command = -self.KP_LATERAL * r
         speed = utils.not_zero(self.speed)
-        heading_command = math.asin(min(max(lateral_speed_command / speed, -1), 1))
+        heading_command = asin(min(max(lateral_speed_command / speed, -1), 1))
         heading_ref = lane_future_heading + min(max(heading_command, -QUARTER_PI), QUARTER_PI)
         heading_rate_command = self.KP_HEADING * wrap_to_pi(heading_ref - self.heading)
-        slip_angle = math.asin(min(max(self.LENGTH / 2 / speed * heading_rate_command, -1), 1))
-        steering_angle = math.atan(2 * math.tan(slip_angle))
+        slip_angle = asin(min(max(self.LENGTH / 2 / speed * heading_rate_command, -1), 1))
+        steering_angle = atan(2 * tan(slip_angle))
         return float(min(max(steering_angle, -self.MAX_STEERING_ANGLE), self.MAX_STEERING_ANGLE))
 
 
@@ -230,7 +261,7 @@ class FastIDMVehicle(IDMVehicle, FastControlledVehicle):
         if ego_vehicle.lane and ego_vehicle.lane.speed_limit is not None:
             ego_target_speed = min(max(ego_target_speed, 0), ego_vehicle.lane.speed_limit)
         acceleration = self.COMFORT_ACC_MAX * (
-            1 - (max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed))) ** self.DELTA)
+            1 - power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA))
         if front_vehicle:
             d = ego_vehicle.lane_distance_to(front_vehicle)
             ratio = self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d)
@@ -241,9 +272,9 @@ class FastIDMVehicle(IDMVehicle, FastControlledVehicle):
         ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
         v = ego_vehicle.speed
         if projected:  # (v_ego − v_front) · direction_ego, the two-term sum numpy's dot makes
-            c, s = math.cos(ego_vehicle.heading), math.sin(ego_vehicle.heading)
+            c, s = cos(ego_vehicle.heading), sin(ego_vehicle.heading)
             v_front, h_front = front_vehicle.speed, front_vehicle.heading
-            dv = (v * c - v_front * math.cos(h_front)) * c + (v * s - v_front * math.sin(h_front)) * s
+            dv = (v * c - v_front * cos(h_front)) * c + (v * s - v_front * sin(h_front)) * s
         else:
             dv = v - front_vehicle.speed
         return self.DISTANCE_WANTED + v * self.TIME_WANTED + v * dv / (2 * math.sqrt(ab))
@@ -346,7 +377,7 @@ SEPARATION_MARGIN = 1e-6  # [m] a pair is skipped only when separated by this mu
 def _swept_box(o, dt: float) -> tuple:
     """Centre, axes, half extents and one step's displacement of a road object's rectangle."""
     x, y = o.position.tolist()
-    c, s = math.cos(o.heading), math.sin(o.heading)
+    c, s = cos(o.heading), sin(o.heading)
     return x, y, c, s, o.LENGTH / 2, o.WIDTH / 2, o.speed * c * dt, o.speed * s * dt
 
 

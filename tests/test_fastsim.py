@@ -91,16 +91,21 @@ def run_lockstep(mode: str, seed: int, policy: str, episodes: int = 1, shield: s
     return seen
 
 
-def test_math_gives_numpy_values_here():
-    """The fast path's premise: math's scalar functions return numpy's values on this machine."""
-    x = np.random.default_rng(0).uniform(-40.0, 40.0, 20_000)
-    unit = np.clip(x / 40.0, -1.0, 1.0)
-    for np_f, math_f, values in ((np.sin, math.sin, x), (np.cos, math.cos, x), (np.tan, math.tan, x),
-                                 (np.arctan, math.atan, x), (np.arcsin, math.asin, unit),
-                                 (np.sqrt, math.sqrt, np.abs(x))):
-        assert all(np_f(v) == math_f(float(v)) for v in values), np_f.__name__
+def test_the_fast_paths_functions_give_numpy_values_here():
+    """The fast path's premise: its scalar functions return numpy's values on this machine (math's where
+    they agree, numpy's where numpy's SIMD code differs), on other arguments than those it chose by."""
+    x = np.random.default_rng(1).uniform(-40.0, 40.0, 20_000)
+    small = np.random.default_rng(2).uniform(-1.0, 1.0, 20_000)
+    for np_f, fast_f in ((np.sin, fastsim.sin), (np.cos, fastsim.cos), (np.tan, fastsim.tan),
+                         (np.arctan, fastsim.atan)):
+        assert all(np_f(v) == fast_f(float(v)) for v in np.concatenate([x, small])), np_f.__name__
+        assert type(fast_f(0.5)) is float  # floats stay floats: numpy scalars would slow the step
+    assert all(np.arcsin(v) == fastsim.asin(float(v)) for v in small)
+    speeds = np.abs(x) / 20
+    assert all(np.power(v, 4.0) == fastsim.power(float(v), 4.0) for v in speeds)  # IDM's (v / v0)^δ
     assert all(utils.wrap_to_pi(np.float64(v)) == fastsim.wrap_to_pi(float(v)) for v in x)
     pairs = x.reshape(-1, 2)
+    assert all(np.sqrt(abs(v)) == math.sqrt(abs(float(v))) for v in x)
     assert all(np.linalg.norm(p) == math.sqrt(p[0] * p[0] + p[1] * p[1]) for p in pairs)
     assert all(np.dot(p, q) == p[0] * q[0] + p[1] * q[1] for p, q in zip(pairs[::2], pairs[1::2]))
 
