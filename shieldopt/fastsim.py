@@ -55,12 +55,16 @@ def _numpy_valued(np_f, math_f, low: float, high: float):
     return math_f
 
 
+def _float_power(x: float, y: float) -> float:
+    return x ** y
+
+
 def _numpy_valued_power():
     """x ** y where it returns numpy's `power` on this machine (tried at IDM's exponent, 4), else numpy's."""
     values = np.random.default_rng(0).uniform(0.0, 3.0, 20_000)
     if any(np.power(v, 4.0) != float(v) ** 4.0 for v in values):
         return lambda x, y: float(np.power(x, y))
-    return lambda x, y: x ** y
+    return _float_power
 
 
 sin = _numpy_valued(np.sin, math.sin, -40.0, 40.0)
@@ -69,6 +73,10 @@ tan = _numpy_valued(np.tan, math.tan, -40.0, 40.0)
 atan = _numpy_valued(np.arctan, math.atan, -40.0, 40.0)
 asin = _numpy_valued(np.arcsin, math.asin, -1.0, 1.0)
 power = _numpy_valued_power()
+# The functions that are numpy's on this machine (for benchmarks/bench_fastsim_functions.py and reports).
+NUMPY_VALUED = tuple(name for name, f, own in (("sin", sin, math.sin), ("cos", cos, math.cos), ("tan", tan, math.tan),
+                                               ("atan", atan, math.atan), ("asin", asin, math.asin),
+                                               ("power", power, _float_power)) if f is not own)
 
 
 def wrap_to_pi(x: float) -> float:
