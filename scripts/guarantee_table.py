@@ -108,9 +108,16 @@ def headline(summaries: list[dict], revisions: list[str]) -> list[str]:
             + _outside_total(ms),
             str(sum(m.get("dead_ends", 0) for m in ms)),
             f"{round(sum(m['success_rate'] * m['episodes'] for m in ms))} / {episodes}",
-            str(sum(m.get("step_limit_episodes", 0) for m in ms)), f"{speed:.2f}",
+            _step_limits_total(ms), f"{speed:.2f}",
             f"{sum(m['interventions'] for m in ms)} / {steps}"]) + " |")
     return lines
+
+
+def _step_limits_total(ms: list[dict]) -> str:
+    """Step-limit episodes added up, with how many followed HDV-HDV crashes where every run counted them."""
+    n = sum(m.get("step_limit_episodes", 0) for m in ms)
+    after = [m.get("step_limit_episodes_after_hdv_crashes") for m in ms]
+    return f"{n} ({sum(after)} after HDV crashes)" if n and None not in after else str(n)
 
 
 def _outside_total(ms: list[dict]) -> str:

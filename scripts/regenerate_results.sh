@@ -30,7 +30,7 @@ for part in "${parts[@]}"; do
       "$PY" scripts/predictor_fidelity.py
       bash scripts/shield_safety.sh
       bash scripts/shield_recheck.sh
-      bash scripts/shield_guarantee.sh && "$PY" scripts/guarantee_table.py
+      bash scripts/shield_guarantee.sh && "$PY" scripts/guarantee_table.py --headline "$(git rev-parse --short HEAD)"
       "$PY" scripts/shield_tables.py
       "$PY" scripts/refutation_causes.py --episodes 20 --out results/shield/refutation_causes_random.json
       "$PY" scripts/example_decision.py
