@@ -98,8 +98,9 @@ def headline(summaries: list[dict], revisions: list[str]) -> list[str]:
         ms = [m for _, m in runs]
         episodes = sum(m["episodes"] for m in ms)
         steps = sum(m["decisions"] for m in ms)
-        # speeds are per step: weight each run by its steps
-        speed = sum(m["avg_speed"] * m["decisions"] for m in ms) / steps if steps else float("nan")
+        # speeds are per step: weight each run by its steps (without a shield there are no decisions to count)
+        weights = [m["decisions"] or m["mean_length"] * m["episodes"] for m in ms]
+        speed = sum(m["avg_speed"] * w for m, w in zip(ms, weights)) / sum(weights)
         seeds = ", ".join(str(s["seed"]) for s, _ in runs)
         lines.append("| " + " | ".join([
             mode, drivers, policy, shield, f"{episodes} ({seeds})", _collisions_total(ms),

@@ -11,7 +11,8 @@ import guarantee_table  # noqa: E402
 def _summary(seed, git, episodes, speed, decisions, violations, rechecked=True, policy="idle"):
     mode = {"episodes": episodes, "collisions": 0, "collisions_by_late_brakers": 0, "avg_speed": speed,
             "success_rate": 1.0, "step_limit_episodes": 0, "decisions": decisions, "interventions": decisions // 2,
-            "certified": decisions, "violations": violations, "dead_ends": 1, "dead_end_causes": {"cut_in": 1}}
+            "certified": decisions, "violations": violations, "dead_ends": 1, "dead_end_causes": {"cut_in": 1},
+            "mean_length": 70.0}
     return {"modes": {"hard": mode}, "drivers": "nominal", "policy": policy, "shield": "optimisation",
             "bounds": "family-safe", "seed": seed, "rechecked": rechecked, "provenance": {"git": git}}
 
