@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import operator
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ from shieldopt.provenance import provenance  # noqa: E402
 
 NAMES = ("sin", "cos", "tan", "atan", "asin", "power")
 MATH = {"sin": math.sin, "cos": math.cos, "tan": math.tan, "atan": math.atan, "asin": math.asin,
-        "power": fastsim._float_power}
+        "power": operator.pow}
 
 
 def median_step_ms(functions: dict, steps: int, seed: int) -> float:

@@ -26,6 +26,7 @@ step; `benchmarks/bench_env.py` measures both paths on the same states.
 from __future__ import annotations
 
 import math
+import operator
 
 import numpy as np
 from highway_env import utils
@@ -40,43 +41,38 @@ TWO_PI = 2 * math.pi
 QUARTER_PI = math.pi / 4
 
 
-def _numpy_valued(np_f, math_f, low: float, high: float):
-    """math_f where it returns np_f's values on this machine, else np_f on a float, as a float.
+# The scalar functions that are numpy's on this machine (`_numpy_valued`), for benchmarks and reports.
+NUMPY_VALUED: list[str] = []
+
+
+def _numpy_valued(name: str, np_f, math_f, samples: list[tuple]):
+    """math_f where it returns np_f's values on `samples` (argument tuples of floats) on this machine,
+    else np_f on floats, as a float.
 
     highway-env calls numpy's functions. numpy sends some to its own SIMD code (SVML on CPUs with
-    AVX-512), whose results differ from the C library's in the last bit for about 0.1-1% of
+    AVX-512), whose results differ from the C library's in the last bit for about 0.1-5% of
     arguments; there math's would change the episodes. 20,000 arguments, in the steering angles'
     range and in a wide one, find such a difference with near certainty.
     """
-    rng = np.random.default_rng(0)
-    for values in (rng.uniform(max(low, -1.0), min(high, 1.0), 10_000), rng.uniform(low, high, 10_000)):
-        if any(np_f(v) != math_f(float(v)) for v in values):
-            return lambda x: float(np_f(x))
-    return math_f
+    if all(np_f(*args) == math_f(*args) for args in samples):
+        return math_f
+    NUMPY_VALUED.append(name)
+    if len(samples[0]) == 2:
+        return lambda x, y: float(np_f(x, y))
+    return lambda x: float(np_f(x))
 
 
-def _float_power(x: float, y: float) -> float:
-    return x ** y
-
-
-def _numpy_valued_power():
-    """x ** y where it returns numpy's `power` on this machine (tried at IDM's exponent, 4), else numpy's."""
-    values = np.random.default_rng(0).uniform(0.0, 3.0, 20_000)
-    if any(np.power(v, 4.0) != float(v) ** 4.0 for v in values):
-        return lambda x, y: float(np.power(x, y))
-    return _float_power
-
-
-sin = _numpy_valued(np.sin, math.sin, -40.0, 40.0)
-cos = _numpy_valued(np.cos, math.cos, -40.0, 40.0)
-tan = _numpy_valued(np.tan, math.tan, -40.0, 40.0)
-atan = _numpy_valued(np.arctan, math.atan, -40.0, 40.0)
-asin = _numpy_valued(np.arcsin, math.asin, -1.0, 1.0)
-power = _numpy_valued_power()
-# The functions that are numpy's on this machine (for benchmarks/bench_fastsim_functions.py and reports).
-NUMPY_VALUED = tuple(name for name, f, own in (("sin", sin, math.sin), ("cos", cos, math.cos), ("tan", tan, math.tan),
-                                               ("atan", atan, math.atan), ("asin", asin, math.asin),
-                                               ("power", power, _float_power)) if f is not own)
+_rng = np.random.default_rng(0)
+_ANGLES = [(v,) for v in _rng.uniform(-1.0, 1.0, 10_000).tolist() + _rng.uniform(-40.0, 40.0, 10_000).tolist()]
+_UNIT = [(v,) for v in _rng.uniform(-1.0, 1.0, 20_000).tolist()]
+_IDM_POWERS = [(v, 4.0) for v in _rng.uniform(0.0, 3.0, 20_000).tolist()]  # (v / v0) ** δ, δ = 4
+sin = _numpy_valued("sin", np.sin, math.sin, _ANGLES)
+cos = _numpy_valued("cos", np.cos, math.cos, _ANGLES)
+tan = _numpy_valued("tan", np.tan, math.tan, _ANGLES)
+atan = _numpy_valued("atan", np.arctan, math.atan, _ANGLES)
+asin = _numpy_valued("asin", np.arcsin, math.asin, _UNIT)
+power = _numpy_valued("power", np.power, operator.pow, _IDM_POWERS)
+del _rng, _ANGLES, _UNIT, _IDM_POWERS
 
 
 def wrap_to_pi(x: float) -> float:
