@@ -57,25 +57,34 @@ def _step_limits(m: dict) -> str:
     return f"{n} ({after} after HDV crashes)" if n and after is not None else str(n)
 
 
-def totals(summaries: list[dict]) -> list[str]:
-    """One line per mode, kind of driver, shield and code revision: the runs' episodes and outcomes added up."""
-    groups: dict[tuple, list[dict]] = {}
+def _grouped(summaries: list[dict], key) -> dict[tuple, list[tuple[dict, dict]]]:
+    """(summary, its one mode's figures with `rechecked`) per key(summary, mode), in the summaries' order."""
+    groups: dict[tuple, list[tuple[dict, dict]]] = {}
     for summary in summaries:
         (mode, m), = summary["modes"].items()
-        shield = shield_label(summary)
-        key = (mode, summary.get("drivers", "nominal"), shield, summary["provenance"]["git"])
-        groups.setdefault(key, []).append(dict(m, rechecked=summary.get("rechecked", True)))
+        groups.setdefault(key(summary, mode), []).append((summary, dict(m, rechecked=summary.get("rechecked", True))))
+    return groups
+
+
+def _refuted_total(ms: list[dict]) -> str:
+    """Refuted of certified, added up over the re-checked runs."""
+    return (f"{sum(m['violations'] for m in ms if m['rechecked'])} / {sum(m['certified'] for m in ms if m['rechecked'])}"
+            + _outside_total(ms))
+
+
+def totals(summaries: list[dict]) -> list[str]:
+    """One line per mode, kind of driver, shield and code revision: the runs' episodes and outcomes added up."""
+    groups = _grouped(summaries, lambda s, mode: (mode, s.get("drivers", "nominal"), shield_label(s), s["provenance"]["git"]))
     head = ("mode", "drivers", "shield (bounds)", "code (git)", "episodes", "collisions (by late brakers)", "episodes re-checked",
             "refuted / certified (re-checked runs)",
             "dead ends", "step-limit episodes")
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for (mode, drivers, shield, git), ms in groups.items():
+    for (mode, drivers, shield, git), runs in groups.items():
+        ms = [m for _, m in runs]
         lines.append("| " + " | ".join([mode, drivers, shield, git, str(sum(m["episodes"] for m in ms)),
                                         _collisions_total(ms),
                                         str(sum(m["episodes"] for m in ms if m["rechecked"])),
-                                        f"{sum(m['violations'] for m in ms if m['rechecked'])} / "
-                                        f"{sum(m['certified'] for m in ms if m['rechecked'])}"
-                                        + _outside_total(ms),
+                                        _refuted_total(ms),
                                         str(sum(m.get("dead_ends", 0) for m in ms)),
                                         str(sum(m.get("step_limit_episodes", 0) for m in ms))]) + " |")
     return lines
@@ -83,13 +92,8 @@ def totals(summaries: list[dict]) -> list[str]:
 
 def headline(summaries: list[dict], revisions: list[str]) -> list[str]:
     """The runs at `revisions`, added up per mode, drivers, policy and shield."""
-    groups: dict[tuple, list[tuple[dict, dict]]] = {}
-    for summary in summaries:
-        if summary["provenance"]["git"] not in revisions:
-            continue
-        (mode, m), = summary["modes"].items()
-        key = (mode, summary.get("drivers", "nominal"), summary["policy"], shield_label(summary))
-        groups.setdefault(key, []).append((summary, dict(m, rechecked=summary.get("rechecked", True))))
+    groups = _grouped([s for s in summaries if s["provenance"]["git"] in revisions],
+                      lambda s, mode: (mode, s.get("drivers", "nominal"), s["policy"], shield_label(s)))
     head = ("mode", "drivers", "policy", "shield (bounds)", "episodes (seeds)", "collisions (by late brakers)",
             "episodes re-checked", "refuted / certified", "dead ends", "merge success", "step-limit episodes",
             "avg speed [m/s]", "interventions / decisions")
@@ -104,9 +108,7 @@ def headline(summaries: list[dict], revisions: list[str]) -> list[str]:
         seeds = ", ".join(str(s["seed"]) for s, _ in runs)
         lines.append("| " + " | ".join([
             mode, drivers, policy, shield, f"{episodes} ({seeds})", _collisions_total(ms),
-            str(sum(m["episodes"] for m in ms if m["rechecked"])),
-            f"{sum(m['violations'] for m in ms if m['rechecked'])} / {sum(m['certified'] for m in ms if m['rechecked'])}"
-            + _outside_total(ms),
+            str(sum(m["episodes"] for m in ms if m["rechecked"])), _refuted_total(ms),
             str(sum(m.get("dead_ends", 0) for m in ms)),
             f"{round(sum(m['success_rate'] * m['episodes'] for m in ms))} / {episodes}",
             _step_limits_total(ms), f"{speed:.2f}",
