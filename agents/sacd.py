@@ -52,6 +52,13 @@ class SACDConfig:
     # out the workers' uneven step times, while the learner's updates share the cores. On 2 cores, 4 gave 1.28x
     # the env steps per second of 1, and 8 or 16 no more (benchmarks/bench_training.py, docs/agents.md).
     rollout_steps: int = 4
+    # Kickstarting (Schmitt et al., 2018, arXiv 1803.03835): the policy loss also takes the cross-entropy to
+    # a teacher's action in each sampled state (agents.workers.TEACHERS; "" for none), weighted by
+    # teacher_weight, falling linearly to 0 over teacher_decay_steps env steps of a stage (0: constant).
+    # The teacher only labels states; the learner drives. 0, the paper's Algorithm 1, has no teacher.
+    teacher: str = ""
+    teacher_weight: float = 0.0
+    teacher_decay_steps: int = 0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "buffer_size", "update_every", "gradient_steps", "target_update_every", "hidden",
@@ -62,6 +69,25 @@ class SACDConfig:
             raise ValueError(f"--start-steps must be non-negative, got {self.start_steps}")
         if not (self.intervention_penalty >= 0 and math.isfinite(self.intervention_penalty)):
             raise ValueError(f"--intervention-penalty must be a finite number >= 0, got {self.intervention_penalty}")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"--gamma must be in (0, 1], got {self.gamma}")
+        if not (self.teacher_weight >= 0 and math.isfinite(self.teacher_weight)):
+            raise ValueError(f"--teacher-weight must be a finite number >= 0, got {self.teacher_weight}")
+        if self.teacher_weight > 0 and not self.teacher:
+            raise ValueError("--teacher-weight needs a --teacher")
+        if self.teacher:
+            from agents.workers import TEACHERS
+
+            if self.teacher not in TEACHERS:
+                raise ValueError(f"--teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
+        if self.teacher_decay_steps < 0:
+            raise ValueError(f"--teacher-decay-steps must be non-negative, got {self.teacher_decay_steps}")
+
+    def teacher_weight_at(self, step: int) -> float:
+        """The teacher term's weight after `step` env steps of this stage."""
+        if not self.teacher_decay_steps:
+            return self.teacher_weight
+        return self.teacher_weight * max(0.0, 1.0 - step / self.teacher_decay_steps)
 
     @classmethod
     def from_dict(cls, d: dict) -> "SACDConfig":
@@ -74,6 +100,9 @@ class SACDConfig:
 # steps, a hard target update every 8000 steps.
 PAPER = SACDConfig(batch_size=256, buffer_size=500_000, gamma=0.99, start_steps=1000, update_every=4,
                    gradient_steps=1, target_update_every=8000, rollout_steps=1)
+
+
+NO_TEACHER = -1  # a transition without a teacher's action
 
 
 def mlp(n_in: int, n_out: int, hidden: int) -> nn.Sequential:
@@ -112,7 +141,10 @@ def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 class ReplayBuffer:
-    """A ring buffer of (obs, action, reward, next_obs, terminated) in numpy."""
+    """A ring buffer of (obs, action, reward, next_obs, terminated, teacher) in numpy.
+
+    `teacher` is a teacher's action in obs, or NO_TEACHER where none was recorded (SACDConfig.teacher).
+    """
 
     def __init__(self, capacity: int, obs_dim: int) -> None:
         self.capacity, self.size, self.pos = capacity, 0, 0
@@ -121,11 +153,12 @@ class ReplayBuffer:
         self.actions = np.zeros(capacity, np.int64)
         self.rewards = np.zeros(capacity, np.float32)
         self.terminated = np.zeros(capacity, np.float32)
+        self.teacher = np.full(capacity, NO_TEACHER, np.int64)
 
-    def add(self, obs, action: int, reward: float, next_obs, terminated: bool) -> None:
+    def add(self, obs, action: int, reward: float, next_obs, terminated: bool, teacher: int = NO_TEACHER) -> None:
         i = self.pos
         self.obs[i], self.actions[i], self.rewards[i] = obs, action, reward
-        self.next_obs[i], self.terminated[i] = next_obs, float(terminated)
+        self.next_obs[i], self.terminated[i], self.teacher[i] = next_obs, float(terminated), teacher
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
@@ -133,7 +166,7 @@ class ReplayBuffer:
         idx = rng.integers(self.size, size=batch)
         return {"obs": torch.from_numpy(self.obs[idx]), "actions": torch.from_numpy(self.actions[idx]),
                 "rewards": torch.from_numpy(self.rewards[idx]), "next_obs": torch.from_numpy(self.next_obs[idx]),
-                "terminated": torch.from_numpy(self.terminated[idx])}
+                "terminated": torch.from_numpy(self.terminated[idx]), "teacher": torch.from_numpy(self.teacher[idx])}
 
     def state_dict(self) -> dict:
         """The filled part, losslessly compressed: {"capacity", "size", "pos", "npz": bytes}.
@@ -151,7 +184,8 @@ class ReplayBuffer:
         buf = io.BytesIO()
         np.savez_compressed(buf, table=table, obs_step=np.diff(obs_idx, prepend=0),
                             next_offset=next_idx - obs_idx, actions=self.actions[:n].astype(np.uint8),
-                            rewards=self.rewards[:n], terminated=self.terminated[:n].astype(np.bool_))
+                            rewards=self.rewards[:n], terminated=self.terminated[:n].astype(np.bool_),
+                            teacher=self.teacher[:n].astype(np.int8))
         return {"capacity": self.capacity, "size": n, "pos": self.pos, "npz": buf.getvalue()}
 
     def load_state_dict(self, d: dict) -> None:
@@ -166,6 +200,7 @@ class ReplayBuffer:
                 self.obs[:n], self.next_obs[:n] = z["table"][obs_idx], z["table"][obs_idx + z["next_offset"]]
                 self.actions[:n], self.rewards[:n] = z["actions"], z["rewards"]
                 self.terminated[:n] = z["terminated"]
+                self.teacher[:n] = z["teacher"] if "teacher" in z.files else NO_TEACHER  # older checkpoints: none
             return
         for name in ("obs", "next_obs", "actions", "rewards", "terminated"):
             value = d[name]
@@ -205,8 +240,9 @@ class SACD(nn.Module):
             return int(np.argmax(probs))
         return int(rng.choice(self.n_actions, p=probs / probs.sum()))
 
-    def losses(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """The three objectives: soft Q (with Eq. 1's V), policy (Eq. 3) and temperature (Eq. 2)."""
+    def losses(self, batch: dict[str, torch.Tensor], teacher_weight: float = 0.0) -> dict[str, torch.Tensor]:
+        """The three objectives: soft Q (with Eq. 1's V), policy (Eq. 3, plus the teacher's cross-entropy
+        at `teacher_weight`, SACDConfig.teacher) and temperature (Eq. 2)."""
         alpha = self.log_alpha.exp()
         with torch.no_grad():
             next_probs, next_logp = self.probabilities(batch["next_obs"])
@@ -220,12 +256,17 @@ class SACD(nn.Module):
         probs, logp = self.probabilities(batch["obs"])
         q_min = torch.min(q1_all, q2_all).detach()  # the critics' forward pass, reused without its graph
         pi_loss = (probs * (alpha.detach() * logp - q_min)).sum(-1).mean()  # Eq. (3)
+        labelled = batch["teacher"] != NO_TEACHER if "teacher" in batch else None
+        teacher_ce = torch.zeros(())
+        if teacher_weight and labelled is not None and bool(labelled.any()):
+            teacher_ce = F.nll_loss(logp[labelled], batch["teacher"][labelled])
+            pi_loss = pi_loss + teacher_weight * teacher_ce
         alpha_loss = (probs.detach() * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum(-1).mean()  # Eq. (2)
         entropy = -(probs * logp).sum(-1).mean()
         return {"q": q_loss, "pi": pi_loss, "alpha": alpha_loss, "entropy": entropy.detach(),
-                "alpha_value": alpha.detach()}
+                "alpha_value": alpha.detach(), "teacher_ce": teacher_ce.detach()}
 
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, batch: dict[str, torch.Tensor], teacher_weight: float = 0.0) -> dict[str, float]:
         """One gradient step of all three losses.
 
         Each loss reaches only its own parameters (the policy loss sees α and
@@ -233,7 +274,7 @@ class SACD(nn.Module):
         backward pass of their sum gives each optimiser exactly the gradient of
         its own loss, with one pass's overhead instead of three.
         """
-        out = self.losses(batch)
+        out = self.losses(batch, teacher_weight)
         for opt in (self.q_opt, self.pi_opt, self.alpha_opt):
             opt.zero_grad()
         (out["q"] + out["pi"] + out["alpha"]).backward()

@@ -49,7 +49,7 @@ from agents import checkpoint
 from agents.acktr import ACKTR, ACKTRConfig
 from agents.evaluation import EVAL_SEED
 from agents.policies import SB3_ALGOS, sb3_class
-from agents.sacd import PAPER, SACD, ReplayBuffer, SACDConfig
+from agents.sacd import NO_TEACHER, PAPER, SACD, ReplayBuffer, SACDConfig
 from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes
 
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
@@ -335,13 +335,13 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
             stale = [w for w in range(cfg.workers) if sent[w] != version and not uniform]
             actor = actor_layers(model.state_dict()) if stale else None  # only to the workers whose copy is old
             layers = [actor if w in stale else None for w in range(cfg.workers)]
-            envs.rollout_async(steps, layers, uniform)
+            envs.rollout_async(steps, layers, uniform, s.teacher if s.teacher_weight else None)
             sent = [version if layers[w] is not None else sent[w] for w in range(cfg.workers)]
             # The gradient steps due in this round run while the workers simulate it.
             before, after = run.step, run.step + sum(steps)
             if after >= s.start_steps and buffer.size >= s.batch_size:
                 for _ in range(crossed(before, after, s.update_every) * s.gradient_steps):
-                    model.update(buffer.sample(s.batch_size, rng))
+                    model.update(buffer.sample(s.batch_size, rng), s.teacher_weight_at(run.step))
                     version += 1
             rollouts = envs.rollout_wait()
             for i in range(max(steps)):  # interleaved, as the workers stepped
@@ -350,10 +350,11 @@ def train_sacd(cfg: TrainConfig, resume: bool, progress: bool) -> dict:
                         continue
                     proposed, st = rollouts[w][i]
                     executed = st.info["shield"]["executed"] if "shield" in st.info else proposed  # Alg. 1, l. 19
-                    buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated)
+                    teacher = st.info.get("teacher", NO_TEACHER)
+                    buffer.add(obs[w], executed, st.reward, st.obs.reshape(-1), st.terminated, teacher)
                     if s.intervention_penalty and executed != proposed:  # the proposal, penalised
                         buffer.add(obs[w], proposed, st.reward - s.intervention_penalty, st.obs.reshape(-1),
-                                   st.terminated)
+                                   st.terminated, teacher)
                     run.step += 1
                     run.on_transition(w, st.reward, st.terminated or st.truncated, st.info, payload)
                     obs[w] = (st.reset_obs if st.reset_obs is not None else st.obs).reshape(-1)
@@ -551,6 +552,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--update-every", type=int, help=f"env steps between updates (default {SACDConfig.update_every})")
     p.add_argument("--gradient-steps", type=int, help=f"gradient steps per update (default {SACDConfig.gradient_steps})")
     p.add_argument("--start-steps", type=int, help=f"uniform-random steps first (default {SACDConfig.start_steps})")
+    p.add_argument("--gamma", type=float, help=f"SAC-Discrete discount (default {SACDConfig.gamma})")
     p.add_argument("--target-update-every", type=int,
                    help=f"env steps between hard target updates (default {SACDConfig.target_update_every})")
     p.add_argument("--rollout-steps", type=int,
@@ -558,6 +560,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-entropy-ratio", type=float, default=SACDConfig.target_entropy_ratio)
     p.add_argument("--intervention-penalty", type=float, default=SACDConfig.intervention_penalty,
                    help="also store each replaced proposal, its reward less this (default 0: the paper's)")
+    p.add_argument("--teacher", default=SACDConfig.teacher,
+                   help="kickstarting: a driver whose action in each state the policy also imitates (rule)")
+    p.add_argument("--teacher-weight", type=float, default=SACDConfig.teacher_weight,
+                   help="weight of the teacher's cross-entropy in the policy loss (default 0: no teacher)")
+    p.add_argument("--teacher-decay-steps", type=int, default=SACDConfig.teacher_decay_steps,
+                   help="env steps over which that weight falls linearly to 0 (default 0: constant)")
     return p
 
 
@@ -565,10 +573,11 @@ def sacd_config(args: argparse.Namespace) -> SACDConfig:
     """The paper's preset or the default, then every knob given on the command line."""
     base = PAPER if args.paper_settings else SACDConfig()
     knobs = {k: getattr(args, k) for k in ("batch_size", "update_every", "gradient_steps", "start_steps",
-                                          "target_update_every", "rollout_steps")
+                                          "target_update_every", "rollout_steps", "gamma")
              if getattr(args, k) is not None}
     return replace(base, target_entropy_ratio=args.target_entropy_ratio,
-                   intervention_penalty=args.intervention_penalty, **knobs)
+                   intervention_penalty=args.intervention_penalty, teacher=args.teacher,
+                   teacher_weight=args.teacher_weight, teacher_decay_steps=args.teacher_decay_steps, **knobs)
 
 
 def main(argv=None) -> int:

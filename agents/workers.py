@@ -30,6 +30,7 @@ from typing import Any, Callable
 import gymnasium
 import numpy as np
 
+from shieldopt import drivers
 from shieldopt import seeds as seed_streams
 from shieldopt.policy import MLPPolicy
 from shieldopt.scenario import DEFAULT_BOUNDS
@@ -124,6 +125,9 @@ class Step:
 # The stream, beside an episode's seed, of the actions a worker samples in that episode (rollout).
 ACTION_STREAM = 7
 
+# Drivers whose action a rollout can record beside each transition, for a learner to imitate (kickstarting).
+TEACHERS = {"rule": drivers.rule_based}
+
 
 class _Local:
     """One env in this process, behind the worker protocol."""
@@ -156,9 +160,11 @@ class _Local:
             step.reset_obs = self.reset()
         return step
 
-    def rollout(self, n: int, layers: list | None, uniform: bool) -> list[tuple[int, Step]]:
+    def rollout(self, n: int, layers: list | None, uniform: bool, teacher: str | None = None) -> list[tuple[int, Step]]:
         """n steps with actions this worker samples: uniformly, or from the actor (`layers`, if given,
-        replace the one it holds: shieldopt.policy.actor_layers). Returns (proposed action, transition) per step."""
+        replace the one it holds: shieldopt.policy.actor_layers). Returns (proposed action, transition) per step.
+        With a `teacher` (a name in TEACHERS), each transition's info["teacher"] is that driver's action
+        in the state the step started from; the teacher never drives."""
         if layers is not None:
             self.actor = MLPPolicy(layers)
         if not uniform and self.actor is None:
@@ -166,7 +172,11 @@ class _Local:
         out = []
         for _ in range(n):
             action = int(self.rng.integers(self.n_actions)) if uniform else self.actor.sample(self.obs, self.rng)
-            out.append((action, self.step(action)))
+            label = TEACHERS[teacher](self.env, None, self.obs) if teacher else None
+            step = self.step(action)
+            if label is not None:
+                step.info["teacher"] = int(label)
+            out.append((action, step))
         return out
 
     def episode(self) -> int:
@@ -320,7 +330,7 @@ class EnvWorkers:
         self.workers = [_Process(b) for b in builds] if processes else [b() for b in builds]
         self._actions: list[int] = []
         self._rollout: list = []
-        self._uniform = False
+        self._uniform, self._teacher = False, None
 
     def reset(self) -> np.ndarray:
         if self.processes:
@@ -343,22 +353,22 @@ class EnvWorkers:
             return [w.result() for w in stepped]
         return [w.step(a) for w, a in zip(stepped, self._actions)]
 
-    def rollout_async(self, steps: list[int], layers: list, uniform: bool) -> None:
+    def rollout_async(self, steps: list[int], layers: list, uniform: bool, teacher: str | None = None) -> None:
         """Worker i takes steps[i] steps (none if 0), sampling its own actions: uniformly, or from its
         copy of the actor, which layers[i] replaces where it is not None (see _Local.rollout)."""
         self._rollout = list(zip(self.workers, steps, layers))
-        self._uniform = uniform
+        self._uniform, self._teacher = uniform, teacher
         if self.processes:
             for w, n, lay in self._rollout:
                 if n:
-                    w.call_async("rollout", n, lay, uniform)
+                    w.call_async("rollout", n, lay, uniform, teacher)
 
     def rollout_wait(self) -> list[list[tuple[int, Step]]]:
         """Each worker's (proposed action, transition) pairs of the last rollout_async, in worker order
         (an empty list for a worker that took no steps)."""
         if self.processes:
             return [w.result() if n else [] for w, n, _ in self._rollout]
-        return [w.rollout(n, lay, self._uniform) if n else [] for w, n, lay in self._rollout]
+        return [w.rollout(n, lay, self._uniform, self._teacher) if n else [] for w, n, lay in self._rollout]
 
     def episodes(self) -> list[int]:
         """Each worker's next episode number: what a checkpoint stores to resume the seed streams."""

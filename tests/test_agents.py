@@ -109,6 +109,38 @@ def test_a_replaced_proposal_is_also_learnt_from_with_the_penalty(tmp_path, pena
         assert buffer.terminated[k] == buffer.terminated[k - 1]
 
 
+def test_the_teacher_term_pulls_the_policy_to_the_teachers_actions_and_decays():
+    """Kickstarting: with a teacher weight the policy loss adds the cross-entropy to the labelled actions
+    (and only theirs); at weight 0, or with no labels, it is Eq. (3) alone."""
+    torch.manual_seed(0)
+    model = SACD(6, 5, SACDConfig(hidden=16, lr=1e-2))
+    obs = torch.randn(64, 6)
+    teacher = torch.full((64,), 3, dtype=torch.int64)
+    teacher[::2] = -1  # unlabelled transitions take no part
+    batch = {"obs": obs, "next_obs": obs, "actions": torch.zeros(64, dtype=torch.int64),
+             "rewards": torch.zeros(64), "terminated": torch.zeros(64), "teacher": teacher}
+    plain = model.losses(batch)
+    unlabelled = model.losses({**batch, "teacher": torch.full((64,), -1)}, 5.0)
+    assert float(plain["teacher_ce"]) == 0 and float(unlabelled["pi"]) == pytest.approx(float(plain["pi"]))
+    with_teacher = model.losses(batch, 2.0)
+    _, logp = model.probabilities(obs[1::2])
+    ce = float(-logp[:, 3].mean())
+    assert float(with_teacher["teacher_ce"]) == pytest.approx(ce, rel=1e-5)
+    assert float(with_teacher["pi"]) == pytest.approx(float(plain["pi"]) + 2.0 * ce, rel=1e-5)
+    for _ in range(300):
+        model.update(batch, 5.0)
+    probs, _ = model.probabilities(obs[1::2])
+    assert bool((probs.argmax(-1) == 3).all())
+    decaying = SACDConfig(teacher="rule", teacher_weight=2.0, teacher_decay_steps=100)
+    assert [decaying.teacher_weight_at(k) for k in (0, 50, 100, 500)] == [2.0, 1.0, 0.0, 0.0]
+    assert SACDConfig(teacher="rule", teacher_weight=2.0).teacher_weight_at(10**6) == 2.0
+    buffer, again = ReplayBuffer(10, 6), ReplayBuffer(10, 6)
+    for k in range(4):
+        buffer.add(np.full(6, k, np.float32), 1, 0.0, np.full(6, k + 1, np.float32), False, [3, -1, 0, 4][k])
+    again.load_state_dict(buffer.state_dict())
+    assert again.teacher[:4].tolist() == [3, -1, 0, 4]
+
+
 def test_the_workers_numpy_actor_gives_the_learners_probabilities():
     """An env worker samples from shieldopt's MLPPolicy, a numpy copy of the actor: the same distribution as torch's."""
     import torch
@@ -219,6 +251,11 @@ def test_resume_after_kill_reproduces_the_step_counter(tmp_path):
     (["--rollout-steps", "0", "--out", "x"], "rollout-steps"),
     (["--intervention-penalty", "-1", "--out", "x"], "intervention-penalty"),
     (["--intervention-penalty", "nan", "--out", "x"], "intervention-penalty"),
+    (["--gamma", "0", "--out", "x"], "gamma"),
+    (["--teacher-weight", "-1", "--teacher", "rule", "--out", "x"], "teacher-weight"),
+    (["--teacher-weight", "1", "--out", "x"], "needs a --teacher"),
+    (["--teacher", "expert", "--teacher-weight", "1", "--out", "x"], "--teacher must be one of"),
+    (["--teacher-decay-steps", "-5", "--out", "x"], "teacher-decay-steps"),
     (["--init-from", "/no/such.pt", "--out", "OUT", "--steps", "1"], "checkpoint not found"),
 ])
 def test_bad_training_arguments_are_one_line_exit_2(tmp_path, argv, fragment):

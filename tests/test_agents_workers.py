@@ -177,3 +177,23 @@ def test_run_episodes_shows_every_step_to_its_hook():
     assert len(seen) == sum(r["length"] for r in records) > 0
     assert {a for a, _ in seen} == {3}
     assert sum(v for _, v in seen) == pytest.approx(sum(r["speed_sum"] for r in records))
+
+
+def test_a_rollout_with_a_teacher_records_its_action_in_the_state_the_step_left():
+    """Each transition's info["teacher"] is the rule's action in the state before the step (none without one)."""
+    from shieldopt import drivers
+
+    envs = EnvWorkers(EnvSpec("hard", "heuristic", 7), 1, seed=3, processes=False)
+    local = envs.workers[0]
+    try:
+        envs.reset()
+        for _ in range(40):
+            expected = drivers.rule_based(local.env, None, local.obs)
+            envs.rollout_async([1], [None], True, "rule")
+            (_, step), = envs.rollout_wait()[0]
+            assert step.info["teacher"] == expected
+        envs.rollout_async([1], [None], True)
+        (_, step), = envs.rollout_wait()[0]
+        assert "teacher" not in step.info
+    finally:
+        envs.close()
