@@ -56,11 +56,17 @@ class Run:
     shield: str  # none | heuristic | optimisation
     horizon: int
     seed: int
+    teacher: str = ""  # kickstarted by this driver (agents.workers.TEACHERS); "" for none, the paper's
 
     @property
     def name(self) -> str:
         shield = {"none": "none", "heuristic": f"heur_T{self.horizon}", "optimisation": f"opt_T{self.horizon}"}[self.shield]
-        return f"{self.algo}_{shield}_s{self.seed}"
+        return f"{self.algo}_{shield}{'_ks' if self.teacher else ''}_s{self.seed}"
+
+
+# A kickstarted stage's teacher weight, falling linearly to 0 over the stage (chosen on hard validation
+# episodes from medium weights: results/runs_issue20_tuning/README.md). The stage ends as plain SAC-Discrete.
+KICKSTART_WEIGHT = 1.0
 
 
 def _seeds(*runs_of_seed) -> list[Run]:
@@ -75,6 +81,8 @@ TABLE3 = HEADLINE + [Run("sacd", shield, h, 0) for h in (3, 9) for shield in ("o
 BASELINES = [Run(algo, "none", 7, 0) for algo in ("ppo", "a2c", "acktr")]
 TABLE4 = [r for r in HEADLINE if r.shield != "heuristic"] + BASELINES
 PAPER_RUNS = HEADLINE + TABLE3[len(HEADLINE):] + BASELINES  # both tables, each run once
+# Safe SACD (optimisation shield, T_n = 7) kickstarted by the rule-based driver: the tuned setting.
+KICKSTARTED = [Run("sacd", "optimisation", 7, s, teacher="rule") for s in range(3)]
 
 GRIDS: dict[str, tuple[list[Run], Budget]] = {
     "table3": (TABLE3, Budget()),
@@ -87,7 +95,8 @@ GRIDS: dict[str, tuple[list[Run], Budget]] = {
     # Issue 20: the paper grid at one revision and a real budget. The headline rows (SAC-Discrete and
     # Safe SACD with both shields at T_n = 7) have 3 seeds and every other row 1; 300 test episodes
     # per mode (SPEC §1 asks for 100; issue 20 for 300 in the headline rows); 25 evaluation points per stage.
-    "issue20": (PAPER_RUNS,
+    # The kickstarted Safe SACD rows come after the paper's.
+    "issue20": (PAPER_RUNS + KICKSTARTED,
                 Budget(easy=100_000, medium=100_000, hard=100_000, eval_episodes=10, test_episodes=300,
                        checkpoint_every=5_000, eval_points=25)),
     # A few hundred steps per stage, for the tests and for trying the runner out.
@@ -145,6 +154,9 @@ def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
         out = Path(root) / run.name / mode
         # A curriculum stage starts from trained weights: act with them at once, no uniform warm-up.
         sacd = SACDConfig() if previous is None else replace(SACDConfig(), start_steps=0)
+        if run.teacher:
+            sacd = replace(sacd, teacher=run.teacher, teacher_weight=KICKSTART_WEIGHT,
+                           teacher_decay_steps=getattr(budget, mode))
         cfg = TrainConfig(algo=run.algo, shield=run.shield, horizon=run.horizon, mode=mode,
                           steps=getattr(budget, mode), seed=run.seed, out=str(out),
                           init_from=None if previous is None else str(previous / "model.pt"),

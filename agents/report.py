@@ -45,16 +45,18 @@ class Method:
     algo: str
     shield: str
     horizon: int
+    teacher: str = ""  # kickstarted by this driver (agents.experiments.Run.teacher)
 
     @property
     def label(self) -> str:
         if self.algo in FLOOR_NAMES:
             shield = "no shield" if self.shield == "none" else f"{self.shield} shield, T_n={self.horizon}"
             return f"{FLOOR_NAMES[self.algo]}, {shield}"
+        kickstarted = f", kickstarted by the {self.teacher} driver" if self.teacher else ""
         if self.shield == "none":
-            return ALGO_NAMES[self.algo]
+            return ALGO_NAMES[self.algo] + kickstarted
         name = "Safe SACD" if self.algo == "sacd" else ALGO_NAMES[self.algo]
-        return f"{name}, {self.shield} shield, T_n={self.horizon}"
+        return f"{name}, {self.shield} shield, T_n={self.horizon}{kickstarted}"
 
 
 @dataclass(frozen=True)
@@ -70,7 +72,8 @@ class Stage:
 
 
 TABLE3 = [Method("sacd", "none", 7)] + [Method("sacd", s, h) for s in ("heuristic", "optimisation") for h in (3, 7, 9)]
-LEARNED4 = [Method(a, "none", 7) for a in ("acktr", "ppo", "a2c", "sacd")] + [Method("sacd", s, 7) for s in ("heuristic", "optimisation")]
+LEARNED4 = ([Method(a, "none", 7) for a in ("acktr", "ppo", "a2c", "sacd")]
+            + [Method("sacd", s, 7) for s in ("heuristic", "optimisation")] + [Method("sacd", "optimisation", 7, "rule")])
 FLOORS = [Method(d, s, 7) for d in FLOOR_NAMES for s in ("none", "heuristic", "optimisation")]
 TABLE4 = LEARNED4 + FLOORS
 COLUMNS = ("method", "mode", "seeds", "episodes", "collisions", "collision_rate", "collision_lo", "collision_hi",
@@ -79,7 +82,7 @@ COLUMNS = ("method", "mode", "seeds", "episodes", "collisions", "collision_rate"
 
 
 def method_of(test: dict) -> Method:
-    return Method(test["algo"], test["shield"], test["horizon"] if test["shield"] != "none" else 7)
+    return Method(test["algo"], test["shield"], test["horizon"] if test["shield"] != "none" else 7, test.get("teacher", ""))
 
 
 def load_stages(root: Path) -> dict[tuple[Method, str], list[Stage]]:
