@@ -13,7 +13,7 @@ from agents.experiments import GRIDS, Budget, Run, run_chain  # noqa: E402
 from agents.report import write_report  # noqa: E402
 
 TINY = Budget(easy=200, medium=100, hard=100, eval_episodes=1, test_episodes=2, checkpoint_every=100)
-RUNS = [Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0)]
+RUNS = [Run("sacd", "optimisation", 3, 0), Run("sacd", "none", 7, 0), Run("sacd", "optimisation", 7, 0, teacher="rule")]
 
 
 @pytest.fixture(scope="module")
@@ -30,6 +30,10 @@ def test_a_chain_trains_every_stage_from_the_one_before(grid_root):
             stage = grid_root / run.name / mode
             config = json.loads((stage / "config.json").read_text())
             assert config["mode"] == mode and config["steps"] == getattr(TINY, mode)
+            # a kickstarted stage's teacher weight falls to 0 over the stage
+            assert config["sacd"]["teacher"] == run.teacher
+            assert config["sacd"]["teacher_weight"] == (1.0 if run.teacher else 0.0)
+            assert config["sacd"]["teacher_decay_steps"] == (getattr(TINY, mode) if run.teacher else 0)
             assert config["init_from"] == (None if previous is None else str(grid_root / run.name / previous / "model.pt"))
             test = json.loads((stage / "test.json").read_text())
             assert test["test"]["episodes"] == TINY.test_episodes == len(test["test"]["per_episode"])
@@ -59,6 +63,8 @@ def test_report_pools_the_test_episodes(grid_root, tmp_path):
         assert int(r["collisions"]) == test["collisions"] and int(r["episodes"]) == test["episodes"]
         assert float(r["avg_speed"]) == pytest.approx(test["avg_speed"])
     assert "| SAC-Discrete | easy | 1 |" in (tmp_path / "tables" / "table3.md").read_text()
+    table4 = {r["method"] for r in csv.DictReader((tmp_path / "tables" / "table4.csv").open())}
+    assert "Safe SACD, optimisation shield, T_n=7, kickstarted by the rule driver" in table4
     assert (tmp_path / "figures" / "curves_by_horizon.png").stat().st_size > 10_000
     comparison = (tmp_path / "tables" / "paper_comparison.md").read_text()
     easy = json.loads((grid_root / "sacd_none_s0" / "easy" / "test.json").read_text())["test"]

@@ -15,8 +15,8 @@ from agents.train import TrainConfig  # noqa: E402
 def test_issue20_grid_has_the_headline_seeds_the_budget_and_20_points_per_stage():
     runs, budget = GRIDS["issue20"]
     names = [r.name for r in runs]
-    assert len(names) == len(set(names)) == 9 + 4 + 3
-    for prefix in ("sacd_opt_T7", "sacd_heur_T7", "sacd_none"):
+    assert len(names) == len(set(names)) == 9 + 4 + 3 + 3
+    for prefix in ("sacd_opt_T7", "sacd_heur_T7", "sacd_none", "sacd_opt_T7_ks"):
         assert {n for n in names if n.startswith(prefix + "_s")} == {f"{prefix}_s{s}" for s in range(3)}
     assert {"sacd_opt_T3_s0", "sacd_heur_T3_s0", "sacd_opt_T9_s0", "sacd_heur_T9_s0",
             "ppo_none_s0", "a2c_none_s0", "acktr_none_s0"} <= set(names)
@@ -26,6 +26,7 @@ def test_issue20_grid_has_the_headline_seeds_the_budget_and_20_points_per_stage(
         every = budget.eval_every_steps(mode)
         assert steps // every >= 20  # periodic evaluations at every, 2·every, ... and the final one at `steps`
     assert budget.test_episodes >= 300
+    assert {r.teacher for r in runs if "_ks_" in r.name} == {"rule"} and all(not r.teacher for r in runs if "_ks_" not in r.name)
     assert experiments.default_root("issue20") != experiments.default_root("paper")
 
 
