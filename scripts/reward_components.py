@@ -2,13 +2,14 @@
 
     python scripts/reward_components.py [--mode hard] [--episodes 10] [--shield optimisation] [--horizon 7]
                                         [--bounds family-clear|family|nominal]
-                                        [--policy rule|idle|faster|CHECKPOINT ...]
+                                        [--policy rule|idle|faster|CHECKPOINT ...] [--json OUT]
 
 Plays the first --episodes episodes of the validation ("eval") stream with base seed 0, the
 episodes of the learning curves, for each policy (a built-in driver or a checkpoint's actor), and
 prints per policy the mean over episodes of every term of `info["rewards"]` and of the return,
 the mean episode length, the average speed over all steps, and how often each action was proposed
-and executed.
+and executed. Every policy after the first also gets the mean per-episode difference of its return
+from the first's, on the same episodes, with a 95% percentile-bootstrap interval.
 """
 
 from __future__ import annotations
@@ -47,7 +48,16 @@ def components(policy, mode: str, episodes: int, shield: str, horizon: int, boun
     steps = sum(r["length"] for r in records)
     return {"terms": {k: v / episodes for k, v in totals.items()}, "length": steps / episodes,
             "avg_speed": sum(r["speed_sum"] for r in records) / steps,
-            "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items()))}
+            "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items())),
+            "returns": [float(r["return"]) for r in records]}
+
+
+def paired_difference(returns: list[float], reference: list[float], resamples: int = 10_000) -> tuple[float, float, float]:
+    """Mean of the per-episode return differences (same episodes) and its 95% percentile-bootstrap interval."""
+    diff = np.asarray(returns) - np.asarray(reference)
+    rng = np.random.default_rng(0)
+    means = diff[rng.integers(len(diff), size=(resamples, len(diff)))].mean(axis=1)
+    return float(diff.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def main(argv=None) -> int:
@@ -58,6 +68,7 @@ def main(argv=None) -> int:
     parser.add_argument("--horizon", type=int, default=7)
     parser.add_argument("--bounds", choices=list(BOUND_KINDS), default=DEFAULT_BOUNDS, help="whom the shield certifies for")
     parser.add_argument("--policy", nargs="+", default=["rule"], help="rule, idle, faster or a checkpoint path")
+    parser.add_argument("--json", help="also write every policy's figures and per-episode returns here")
     args = parser.parse_args(argv)
     if args.episodes <= 0:
         parser.error("--episodes must be positive")
@@ -68,10 +79,20 @@ def main(argv=None) -> int:
             policies[name] = BUILT_IN[name] if name in BUILT_IN else checkpoint.load_policy(name)
         except checkpoint.CheckpointError as exc:
             parser.error(str(exc))
+    results = {}
     for name, policy in policies.items():
-        r = components(policy, args.mode, args.episodes, args.shield, args.horizon, args.bounds)
+        r = results[name] = components(policy, args.mode, args.episodes, args.shield, args.horizon, args.bounds)
         terms = ", ".join(f"{k} {v:.1f}" for k, v in r["terms"].items())
         print(f"{name}: {terms}; length {r['length']:.1f}; speed {r['avg_speed']:.2f} m/s; proposed {r['proposed']}; executed {r['executed']}")
+    first, *others = results
+    for name in others:  # the same episodes for every policy: differences per episode are paired
+        mean, lo, hi = results[name]["paired_vs_first"] = paired_difference(results[name]["returns"], results[first]["returns"])
+        print(f"{name} - {first}: return {mean:+.1f} per episode [95% bootstrap {lo:+.1f}, {hi:+.1f}]")
+    if args.json:
+        from shieldopt.io import atomic_write_json
+
+        atomic_write_json(args.json, {"mode": args.mode, "episodes": args.episodes, "shield": args.shield,
+                                      "horizon": args.horizon, "bounds": args.bounds, "policies": results})
     return 0
 
 
