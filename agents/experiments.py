@@ -64,9 +64,10 @@ class Run:
         return f"{self.algo}_{shield}{'_ks' if self.teacher else ''}_s{self.seed}"
 
 
-# A kickstarted stage's teacher weight, falling linearly to 0 over the stage (chosen on hard validation
-# episodes from medium weights: results/runs_issue20_tuning/README.md). The stage ends as plain SAC-Discrete.
-KICKSTART_WEIGHT = 1.0
+# A kickstarted stage's teacher weight, constant (chosen on validation episodes only,
+# results/runs_issue20_tuning/README.md: one falling to 0 over a stage let the policy fall back, and a
+# constant 1 imitated the rule more closely and earned less than 0.2).
+KICKSTART_WEIGHT = 0.2
 
 
 def _seeds(*runs_of_seed) -> list[Run]:
@@ -95,7 +96,7 @@ GRIDS: dict[str, tuple[list[Run], Budget]] = {
     # Issue 20: the paper grid at one revision and a real budget. The headline rows (SAC-Discrete and
     # Safe SACD with both shields at T_n = 7) have 3 seeds and every other row 1; 300 test episodes
     # per mode (SPEC §1 asks for 100; issue 20 for 300 in the headline rows); 25 evaluation points per stage.
-    # The kickstarted Safe SACD rows come after the paper's.
+    # The kickstarted Safe SACD rows (the setting tuned on validation episodes) come after the paper's.
     "issue20": (PAPER_RUNS + KICKSTARTED,
                 Budget(easy=100_000, medium=100_000, hard=100_000, eval_episodes=10, test_episodes=300,
                        checkpoint_every=5_000, eval_points=25)),
@@ -155,8 +156,7 @@ def run_chain(run: Run, budget: Budget, root: str, workers: int = 1) -> dict:
         # A curriculum stage starts from trained weights: act with them at once, no uniform warm-up.
         sacd = SACDConfig() if previous is None else replace(SACDConfig(), start_steps=0)
         if run.teacher:
-            sacd = replace(sacd, teacher=run.teacher, teacher_weight=KICKSTART_WEIGHT,
-                           teacher_decay_steps=getattr(budget, mode))
+            sacd = replace(sacd, teacher=run.teacher, teacher_weight=KICKSTART_WEIGHT)
         cfg = TrainConfig(algo=run.algo, shield=run.shield, horizon=run.horizon, mode=mode,
                           steps=getattr(budget, mode), seed=run.seed, out=str(out),
                           init_from=None if previous is None else str(previous / "model.pt"),

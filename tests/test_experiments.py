@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from agents.experiments import GRIDS, Budget, Run, run_chain  # noqa: E402
+from agents.experiments import GRIDS, KICKSTART_WEIGHT, Budget, Run, run_chain  # noqa: E402
 from agents.report import write_report  # noqa: E402
 
 TINY = Budget(easy=200, medium=100, hard=100, eval_episodes=1, test_episodes=2, checkpoint_every=100)
@@ -30,10 +30,10 @@ def test_a_chain_trains_every_stage_from_the_one_before(grid_root):
             stage = grid_root / run.name / mode
             config = json.loads((stage / "config.json").read_text())
             assert config["mode"] == mode and config["steps"] == getattr(TINY, mode)
-            # a kickstarted stage's teacher weight falls to 0 over the stage
+            # a kickstarted stage has the grid's constant teacher weight
             assert config["sacd"]["teacher"] == run.teacher
-            assert config["sacd"]["teacher_weight"] == (1.0 if run.teacher else 0.0)
-            assert config["sacd"]["teacher_decay_steps"] == (getattr(TINY, mode) if run.teacher else 0)
+            assert config["sacd"]["teacher_weight"] == (KICKSTART_WEIGHT if run.teacher else 0.0) and KICKSTART_WEIGHT > 0
+            assert config["sacd"]["teacher_decay_steps"] == 0
             assert config["init_from"] == (None if previous is None else str(grid_root / run.name / previous / "model.pt"))
             test = json.loads((stage / "test.json").read_text())
             assert test["test"]["episodes"] == TINY.test_episodes == len(test["test"]["per_episode"])
