@@ -62,3 +62,16 @@ def mean_band(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t = _T975[n - 2] if n - 1 <= len(_T975) else 1.96
     half = t * y.std(axis=0, ddof=1) / np.sqrt(n)
     return mean, mean - half, mean + half
+
+
+def paired_difference(scores, reference, level: float = 0.95, reps: int = 10_000,
+                      seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lower, upper) of the per-episode differences scores − reference, taken on the same episodes,
+    with the percentile interval of a bootstrap that resamples the episodes."""
+    diff = np.asarray(scores, dtype=float) - np.asarray(reference, dtype=float)
+    if diff.size == 0:
+        raise ValueError("no paired episodes")
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(diff.size, size=(reps, diff.size))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return float(diff.mean()), float(lo), float(hi)

@@ -8,6 +8,7 @@ Reads ROOT/<run>/<mode>/{test.json, metrics.csv, config.json} as written by
   OUT/tables/table4.{md,csv}   by method, with the floor rows (drivers that do not learn)
   OUT/tables/aggregate.{md,csv}   per method, the IQM over seeds and modes with stratified bootstrap 95% CIs
   OUT/tables/paper_comparison.md   our collision rate and speed beside the paper's
+  OUT/tables/vs_floors.{md,csv}   each shielded learner's test return minus each floor's, paired by episode
   OUT/figures/curves_by_horizon.{png,csv}, OUT/figures/curves_by_method.{png,csv}
     evaluation return and speed per curriculum stage: the mean over seeds with a Student t 95% band
 Rows pool the test episodes of every seed of a method; a stage that has not
@@ -28,7 +29,7 @@ import numpy as np
 
 from shieldopt.io import atomic_write_bytes, atomic_write_text, read_json
 
-from agents.aggregate import iqm_ci, mean_band
+from agents.aggregate import iqm_ci, mean_band, paired_difference
 from agents.evaluation import summarise
 
 MODES = ("easy", "medium", "hard")
@@ -183,6 +184,60 @@ def aggregate(methods: list[Method], stages: dict) -> list[dict]:
     return rows
 
 
+VS_FLOORS_COLUMNS = ("method", "mode", "seeds", "episodes", "return", *(f"minus_{d}{e}" for d in FLOOR_NAMES
+                                                                         for e in ("", "_lo", "_hi")), "git")
+
+
+def per_episode_returns(stages: list[Stage]) -> dict[int, float]:
+    """Test episode seed -> return, averaged over the stages (seeds of a method), which share their test episodes."""
+    returns: dict[int, list[float]] = {}
+    for stage in stages:
+        for e in stage.test["test"]["per_episode"]:
+            returns.setdefault(int(e["seed"]), []).append(float(e["return"]))
+    return {seed: float(np.mean(r)) for seed, r in returns.items()}
+
+
+def vs_floors(methods: list[Method], stages: dict) -> list[dict]:
+    """Each learned method's test return against each floor driver's under the same shield, paired by episode."""
+    rows = []
+    for method in methods:
+        if method.algo in FLOOR_NAMES or method.shield == "none":
+            continue
+        for mode in MODES:
+            if (method, mode) not in stages:
+                continue
+            mine = per_episode_returns(stages[(method, mode)])
+            row = {"method": method.label, "mode": mode, "seeds": len(stages[(method, mode)]),
+                   "episodes": len(mine), "return": float(np.mean(list(mine.values()))),
+                   "git": revisions(stages[(method, mode)])}
+            for driver in FLOOR_NAMES:
+                floor = stages.get((Method(driver, method.shield, method.horizon), mode))
+                theirs = per_episode_returns(floor) if floor else {}
+                shared = sorted(set(mine) & set(theirs))
+                d = paired_difference([mine[k] for k in shared], [theirs[k] for k in shared]) if shared else (None,) * 3
+                row.update({f"minus_{driver}": d[0], f"minus_{driver}_lo": d[1], f"minus_{driver}_hi": d[2]})
+            rows.append(row)
+    return rows
+
+
+def vs_floors_markdown(rows: list[dict], command: str) -> str:
+    lines = ["# Learned policies against the floor rows under the same shield", "",
+             "Per method and mode: the test return, and its difference from each floor driver's under the same "
+             "shield and T_n, per test episode (every row is tested on the same episodes; a method with several "
+             "seeds is averaged over them per episode first), with a 95% bootstrap interval over the episodes "
+             "(10,000 replicates, percentile interval; `agents.aggregate.paired_difference`). A difference whose "
+             "interval lies above 0 is a return above that floor's on these episodes; the interval says nothing "
+             f"about seed-to-seed spread. Regenerate: `{command}`.", "",
+             "| method | mode | seeds | return | − " + " | − ".join(FLOOR_NAMES.values()) + " | git |",
+             "|---|---|---|---|" + "---|" * len(FLOOR_NAMES) + "---|"]
+    for r in rows:
+        cells = ["–" if r[f"minus_{d}"] is None else
+                 f"{r[f'minus_{d}']:+.1f} [{r[f'minus_{d}_lo']:+.1f}, {r[f'minus_{d}_hi']:+.1f}]" for d in FLOOR_NAMES]
+        lines.append(f"| {r['method']} | {r['mode']} | {r['seeds']} | {r['return']:.1f} | " + " | ".join(cells)
+                     + f" | {r['git']} |")
+    return "\n".join(lines) + "\n"
+
+
 def aggregate_markdown(rows: list[dict], command: str) -> str:
     lines = ["# Aggregates over seeds and modes", "",
              "Per method and metric: the interquartile mean (IQM) of one score per (seed, mode), each a stage's "
@@ -335,6 +390,9 @@ def write_report(root: Path, out: Path) -> list[Path]:
         write(out / "tables" / f"{name}.csv", to_csv(rows))
         write(out / "tables" / f"{name}.md", to_markdown(rows, title, command))
     write(out / "tables" / "paper_comparison.md", comparison(list(every.values()), command))
+    against = vs_floors(list(dict.fromkeys(TABLE3 + TABLE4)), stages)
+    write(out / "tables" / "vs_floors.csv", to_csv(against, VS_FLOORS_COLUMNS))
+    write(out / "tables" / "vs_floors.md", vs_floors_markdown(against, command))
     agg = aggregate(list(dict.fromkeys(TABLE3 + TABLE4)), stages)
     write(out / "tables" / "aggregate.csv", to_csv(agg, AGGREGATE_COLUMNS))
     write(out / "tables" / "aggregate.md", aggregate_markdown(agg, command))

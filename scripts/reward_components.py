@@ -24,6 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import shieldopt  # noqa: E402
+from agents.aggregate import paired_difference  # noqa: E402
 from agents.workers import EnvSpec, run_episodes  # noqa: E402
 from shieldopt import drivers  # noqa: E402
 from shieldopt.scenario import BOUND_KINDS, DEFAULT_BOUNDS  # noqa: E402
@@ -50,14 +51,6 @@ def components(policy, mode: str, episodes: int, shield: str, horizon: int, boun
             "avg_speed": sum(r["speed_sum"] for r in records) / steps,
             "proposed": dict(sorted(proposed.items())), "executed": dict(sorted(executed.items())),
             "returns": [float(r["return"]) for r in records]}
-
-
-def paired_difference(returns: list[float], reference: list[float], resamples: int = 10_000) -> tuple[float, float, float]:
-    """Mean of the per-episode return differences (same episodes) and its 95% percentile-bootstrap interval."""
-    diff = np.asarray(returns) - np.asarray(reference)
-    rng = np.random.default_rng(0)
-    means = diff[rng.integers(len(diff), size=(resamples, len(diff)))].mean(axis=1)
-    return float(diff.mean()), float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def main(argv=None) -> int:

@@ -144,3 +144,19 @@ def test_plot_curves_draws_one_band_per_method_from_run_folders(report, tmp_path
     assert out.stat().st_size > 10_000
     assert plot_curves.main([str(root / "floor_idle_none" / "hard"), "--out", str(out)]) == 2  # no config.json
     assert "unreadable" in capsys.readouterr().err
+
+
+def test_learners_are_set_against_the_floors_under_the_same_shield_episode_by_episode(report):
+    """Seeds are averaged per test episode, then paired with the floor's return on that episode."""
+    _, out = report
+    rows = {(r["method"], r["mode"]): r for r in read_csv(out / "tables" / "vs_floors.csv")}
+    hard = rows[("Safe SACD, optimisation shield, T_n=7", "hard")]
+    mean_over_seeds = np.mean([per_mode[2] for per_mode in RETURNS.values()])  # 29, on test episodes 0 and 1
+    assert float(hard["return"]) == pytest.approx(mean_over_seeds) and hard["seeds"] == "3"
+    diffs = [mean_over_seeds - 40.0, mean_over_seeds + 200.0]  # the floor's episodes 0 and 1 (its 2 is unshared)
+    assert float(hard["minus_idle"]) == pytest.approx(np.mean(diffs))
+    assert min(diffs) <= float(hard["minus_idle_lo"]) <= float(hard["minus_idle_hi"]) <= max(diffs)
+    assert hard["minus_rule"] == ""  # no rule-based floor under this shield in these runs
+    assert ("Safe SACD, optimisation shield, T_n=7", "easy") in rows  # a mode without floors keeps its row
+    md = (out / "tables" / "vs_floors.md").read_text()
+    assert "| Safe SACD, optimisation shield, T_n=7 | hard | 3 | 29.0 | +109.0 [" in md and "| – |" in md

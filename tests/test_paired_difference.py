@@ -1,14 +1,10 @@
-"""scripts/reward_components.py's paired comparison of policies on the same episodes."""
-
-import sys
-from pathlib import Path
+"""The paired comparison of policies on the same episodes (agents.aggregate, used by
+scripts/reward_components.py and agents.report's table against the rule-based floor)."""
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-
-from reward_components import paired_difference  # noqa: E402
+from agents.aggregate import paired_difference
 
 
 def test_the_paired_difference_is_the_mean_per_episode_gap_with_an_interval_around_it():
