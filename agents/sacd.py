@@ -53,7 +53,7 @@ class SACDConfig:
     # the env steps per second of 1, and 8 or 16 no more (benchmarks/bench_training.py, docs/agents.md).
     rollout_steps: int = 4
     # Kickstarting (Schmitt et al., 2018, arXiv 1803.03835): the policy loss also takes the cross-entropy to
-    # a teacher's action in each sampled state (agents.workers.TEACHERS; "" for none), weighted by
+    # a teacher's action in each sampled state (agents.workers.TEACHERS, checked by TrainConfig; "" for none), weighted by
     # teacher_weight, falling linearly to 0 over teacher_decay_steps env steps of a stage (0: constant).
     # The teacher only labels states; the learner drives. 0, the paper's Algorithm 1, has no teacher.
     teacher: str = ""
@@ -75,11 +75,6 @@ class SACDConfig:
             raise ValueError(f"--teacher-weight must be a finite number >= 0, got {self.teacher_weight}")
         if self.teacher_weight > 0 and not self.teacher:
             raise ValueError("--teacher-weight needs a --teacher")
-        if self.teacher:
-            from agents.workers import TEACHERS
-
-            if self.teacher not in TEACHERS:
-                raise ValueError(f"--teacher must be one of {', '.join(TEACHERS)}, got {self.teacher!r}")
         if self.teacher_decay_steps < 0:
             raise ValueError(f"--teacher-decay-steps must be non-negative, got {self.teacher_decay_steps}")
 

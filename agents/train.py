@@ -50,7 +50,7 @@ from agents.acktr import ACKTR, ACKTRConfig
 from agents.evaluation import EVAL_SEED
 from agents.policies import SB3_ALGOS, sb3_class
 from agents.sacd import NO_TEACHER, PAPER, SACD, ReplayBuffer, SACDConfig
-from agents.workers import EnvSpec, EnvWorkers, Evaluator, SeededEpisodes
+from agents.workers import TEACHERS, EnvSpec, EnvWorkers, Evaluator, SeededEpisodes
 
 ALGOS = ("sacd", "ppo", "a2c", "acktr")
 SHIELDS = ("none", "heuristic", "optimisation")
@@ -94,6 +94,8 @@ class TrainConfig:
             raise ValueError(f"--seed must be non-negative, got {self.seed}")
         if self.eval_every_steps < 0:
             raise ValueError(f"--eval-every-steps must be non-negative, got {self.eval_every_steps}")
+        if self.sacd.teacher and self.sacd.teacher not in TEACHERS:
+            raise ValueError(f"--teacher must be one of {', '.join(TEACHERS)}, got {self.sacd.teacher!r}")
 
     def evaluation_due(self, step: int, episode: int, episode_ended: bool) -> bool:
         """Whether a periodic evaluation is due after env step `step` (training episode `episode`).
