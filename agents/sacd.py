@@ -251,11 +251,12 @@ class SACD(nn.Module):
         probs, logp = self.probabilities(batch["obs"])
         q_min = torch.min(q1_all, q2_all).detach()  # the critics' forward pass, reused without its graph
         pi_loss = (probs * (alpha.detach() * logp - q_min)).sum(-1).mean()  # Eq. (3)
-        labelled = batch["teacher"] != NO_TEACHER if "teacher" in batch else None
         teacher_ce = torch.zeros(())
-        if teacher_weight and labelled is not None and bool(labelled.any()):
-            teacher_ce = F.nll_loss(logp[labelled], batch["teacher"][labelled])
-            pi_loss = pi_loss + teacher_weight * teacher_ce
+        if teacher_weight and "teacher" in batch:  # looked at only with a teacher: no cost per update without one
+            labelled = batch["teacher"] != NO_TEACHER
+            if bool(labelled.any()):
+                teacher_ce = F.nll_loss(logp[labelled], batch["teacher"][labelled])
+                pi_loss = pi_loss + teacher_weight * teacher_ce
         alpha_loss = (probs.detach() * (-self.log_alpha.exp() * (logp.detach() + self.target_entropy))).sum(-1).mean()  # Eq. (2)
         entropy = -(probs * logp).sum(-1).mean()
         return {"q": q_loss, "pi": pi_loss, "alpha": alpha_loss, "entropy": entropy.detach(),
