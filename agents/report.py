@@ -390,10 +390,11 @@ def write_report(root: Path, out: Path) -> list[Path]:
         write(out / "tables" / f"{name}.csv", to_csv(rows))
         write(out / "tables" / f"{name}.md", to_markdown(rows, title, command))
     write(out / "tables" / "paper_comparison.md", comparison(list(every.values()), command))
-    against = vs_floors(list(dict.fromkeys(TABLE3 + TABLE4)), stages)
+    methods = list(dict.fromkeys(TABLE3 + TABLE4))  # both tables' methods, each once
+    against = vs_floors(methods, stages)
     write(out / "tables" / "vs_floors.csv", to_csv(against, VS_FLOORS_COLUMNS))
     write(out / "tables" / "vs_floors.md", vs_floors_markdown(against, command))
-    agg = aggregate(list(dict.fromkeys(TABLE3 + TABLE4)), stages)
+    agg = aggregate(methods, stages)
     write(out / "tables" / "aggregate.csv", to_csv(agg, AGGREGATE_COLUMNS))
     write(out / "tables" / "aggregate.md", aggregate_markdown(agg, command))
     for name, methods, title in (("curves_by_horizon", TABLE3, "Safe SACD by shield and T_n"),
